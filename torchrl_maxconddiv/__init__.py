@@ -1,0 +1,12 @@
+"""MaxCondDiv reward-free exploration for TorchRL."""
+
+from torchrl_maxconddiv.functional import ccsd, joint_csd, log_gaussian_kernel
+from torchrl_maxconddiv.transforms import MaxCondDivTransform, RoundTransform
+
+__all__ = [
+    "MaxCondDivTransform",
+    "RoundTransform",
+    "ccsd",
+    "joint_csd",
+    "log_gaussian_kernel",
+]

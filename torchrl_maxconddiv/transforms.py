@@ -1,0 +1,502 @@
+"""TorchRL transforms: the MaxCondDiv intrinsic reward and the paper's rounding noise."""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+from numbers import Real
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey, unravel_key
+from torch import Tensor
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import Transform, UnaryTransform
+from torchrl.envs.transforms.utils import _get_reset
+
+from torchrl_maxconddiv.functional import ccsd, joint_csd
+from torchrl_maxconddiv.window import push, window_divergence
+
+__all__ = ["MaxCondDivTransform", "RoundTransform"]
+
+_DIVERGENCES = {"conditional": ccsd, "joint": joint_csd}
+
+
+class MaxCondDivTransform(Transform):
+    r"""Writes the MaxCondDiv intrinsic reward (conditional CS divergence) after every step.
+
+    For each env of the batch the transform keeps the current episode's last
+    ``2 * tau`` transitions :math:`(s_t, a_t, s_{t+1})`. At every step it
+
+    1. appends the new transition (dropping the oldest one beyond ``2 * tau``);
+    2. writes to ``("next", "intrinsic_reward")`` the divergence between the
+       window's *former* part (its oldest :math:`\lfloor n/2 \rfloor`
+       transitions) and its *current* part (the rest), or 0 while the window
+       holds fewer than two transitions; with the default ``divergence`` this is
+       :func:`~torchrl_maxconddiv.ccsd` with :math:`x = (s_t, a_t)` and
+       :math:`y = s_{t+1}` (natural log, Gaussian kernels of width ``sigma``);
+    3. empties the window of every env whose episode ended (``done``) at this
+       step. A reset empties the windows it resets and leaves the others alone.
+
+    Reference: "Maximum Conditional Divergence" exploration (MaxCondDiv),
+    Section 3 and Proposition 2.
+
+    The window is state *owned by the transform* (buffers reset by mask, the
+    idiom of :class:`~torchrl.envs.CatFrames`), not carried in the TensorDict:
+    so nothing window-sized is ever written into a rollout or a collected batch,
+    and the state is saved by :meth:`state_dict`. One instance serves one env
+    (of any batch size); inside a :class:`~torchrl.envs.ParallelEnv`, each worker
+    has its own copy. ``docs/transform.md`` explains the choice.
+
+    Args:
+        tau: half the window length (``2 * tau`` transitions are kept), ``>= 1``.
+        sigma: Gaussian kernel width on :math:`x` (and :math:`y`), ``> 0``.
+
+    Keyword Args:
+        sigma_y: kernel width on :math:`y = s_{t+1}`; defaults to ``sigma``.
+        observation_keys: key or keys of the state :math:`s`; several keys are
+            flattened and concatenated in the given order. Must hold floating
+            tensors. Default ``"observation"``.
+        action_key: key of the action :math:`a_t`, cast to float and flattened
+            (one-hot actions stay one-hot). Default ``"action"``.
+        out_key: where the intrinsic reward goes, under ``"next"``. Default
+            ``"intrinsic_reward"``.
+        reward_key: the env's reward key. Default ``"reward"``.
+        replace_reward: if ``True``, ``reward_key`` receives the intrinsic reward
+            (reward-free training) and the env's reward is kept under
+            ``extrinsic_reward_key`` for logging.
+        beta: if given, ``reward_key`` receives :math:`r_E + \beta r_I` (the
+            paper's eq. 8) and the env's reward is kept under
+            ``extrinsic_reward_key``. Exclusive with ``replace_reward``.
+        extrinsic_reward_key: see ``replace_reward`` and ``beta``. Default
+            ``"extrinsic_reward"``.
+        done_key: the end-of-episode flag. Default ``"done"``.
+        reset_key: the reset key, inferred from the parent env when ``None``.
+        divergence: ``"conditional"`` (MaxCondDiv, default) or ``"joint"``
+            (the MaxJDiv ablation, :func:`~torchrl_maxconddiv.joint_csd`).
+
+    A non-finite value in an observation or an action raises a
+    :class:`ValueError` naming the key, before any state is changed.
+
+    Examples:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
+        >>> env = TransformedEnv(GymEnv("MountainCar-v0"), MaxCondDivTransform(tau=200, sigma=0.1))
+        >>> _ = env.set_seed(0)
+        >>> rollout = env.rollout(5)
+        >>> rollout["next", "intrinsic_reward"].shape
+        torch.Size([5, 1])
+        >>> float(rollout["next", "intrinsic_reward"][0])
+        0.0
+        >>> bool((rollout["next", "intrinsic_reward"][1:] != 0).all())
+        True
+    """
+
+    def __init__(
+        self,
+        tau: int,
+        sigma: float = 1.0,
+        *,
+        sigma_y: float | None = None,
+        observation_keys: NestedKey | Sequence[NestedKey] = "observation",
+        action_key: NestedKey = "action",
+        out_key: NestedKey = "intrinsic_reward",
+        reward_key: NestedKey = "reward",
+        replace_reward: bool = False,
+        beta: float | None = None,
+        extrinsic_reward_key: NestedKey = "extrinsic_reward",
+        done_key: NestedKey = "done",
+        reset_key: NestedKey | None = None,
+        divergence: Literal["conditional", "joint"] = "conditional",
+    ) -> None:
+        if isinstance(tau, bool) or not isinstance(tau, int) or tau < 1:
+            raise ValueError(f"tau must be an integer >= 1, got {tau!r}.")
+        for name, value in (("sigma", sigma), ("sigma_y", sigma_y)):
+            if value is None and name == "sigma_y":
+                continue
+            if isinstance(value, bool) or not isinstance(value, Real):
+                raise ValueError(f"{name} must be a real number > 0, got {value!r}.")
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {value!r}.")
+        if divergence not in _DIVERGENCES:
+            raise ValueError(
+                f"divergence must be one of {sorted(_DIVERGENCES)}, got {divergence!r}."
+            )
+        if beta is not None and replace_reward:
+            raise ValueError("beta and replace_reward=True are exclusive: choose one.")
+        if beta is not None and not (isinstance(beta, Real) and math.isfinite(beta)):
+            raise ValueError(f"beta must be a finite real number, got {beta!r}.")
+        if isinstance(observation_keys, (str, tuple)):
+            observation_keys = [observation_keys]
+        observation_keys = [unravel_key(key) for key in observation_keys]
+        if not observation_keys:
+            raise ValueError("observation_keys must name at least one key.")
+        if len(set(observation_keys)) != len(observation_keys):
+            raise ValueError(f"observation_keys has duplicates: {observation_keys}.")
+        self.action_key = unravel_key(action_key)
+        self.reward_key = unravel_key(reward_key)
+        self.extrinsic_reward_key = unravel_key(extrinsic_reward_key)
+        self.done_key = unravel_key(done_key)
+        self.replace_reward = bool(replace_reward)
+        self.beta = None if beta is None else float(beta)
+        out_keys = [unravel_key(out_key)]
+        if self.mixes_reward:
+            if self.reward_key in (out_keys[0], self.extrinsic_reward_key):
+                raise ValueError(
+                    "out_key and extrinsic_reward_key must differ from reward_key "
+                    "when replace_reward or beta is set."
+                )
+            out_keys += [self.reward_key, self.extrinsic_reward_key]
+        super().__init__(in_keys=observation_keys, out_keys=out_keys)
+        self.tau = tau
+        self.sigma = float(sigma)
+        self.sigma_y = self.sigma if sigma_y is None else float(sigma_y)
+        self.divergence = divergence
+        self._reset_key = None if reset_key is None else unravel_key(reset_key)
+        # Lazily shaped at the first step: [*batch, 2 tau, d_z] and [*batch].
+        self.register_buffer("_window", torch.zeros(0))
+        self.register_buffer("_window_len", torch.zeros(0, dtype=torch.long))
+
+    # ------------------------------------------------------------------ keys
+    @property
+    def observation_keys(self) -> list[NestedKey]:
+        return list(self.in_keys)
+
+    @property
+    def out_key(self) -> NestedKey:
+        return self.out_keys[0]
+
+    @property
+    def mixes_reward(self) -> bool:
+        """Whether ``reward_key`` is rewritten (``replace_reward`` or ``beta``)."""
+        return self.replace_reward or self.beta is not None
+
+    @property
+    def reset_key(self) -> NestedKey:
+        if self._reset_key is not None:
+            return self._reset_key
+        reset_keys = self.parent.reset_keys if self.parent is not None else ["_reset"]
+        if len(reset_keys) != 1:
+            raise RuntimeError(
+                f"Got {len(reset_keys)} reset keys ({reset_keys}); pass reset_key "
+                "to MaxCondDivTransform."
+            )
+        return reset_keys[0]
+
+    # ----------------------------------------------------------------- specs
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        for key in self.observation_keys:
+            if key not in observation_spec.keys(True, True):
+                raise KeyError(
+                    f"MaxCondDivTransform: observation key {key!r} is not in the "
+                    f"env's observation spec (keys: "
+                    f"{list(observation_spec.keys(True, True))}). Set observation_keys."
+                )
+            dtype = observation_spec[key].dtype
+            if dtype is not None and not dtype.is_floating_point:
+                raise ValueError(
+                    f"MaxCondDivTransform: observation {key!r} has dtype {dtype}; the "
+                    "kernel estimator needs floating observations. Cast them first, "
+                    "e.g. with torchrl.envs.DTypeCastTransform."
+                )
+        return observation_spec
+
+    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+        if self.reward_key in reward_spec.keys(True, True):
+            ref = reward_spec[self.reward_key]
+            shape, device, dtype = ref.shape, ref.device, ref.dtype
+        elif self.mixes_reward:
+            raise KeyError(
+                f"MaxCondDivTransform: reward key {self.reward_key!r} is not in the "
+                "env's reward spec, so it cannot be replaced or mixed. Set reward_key."
+            )
+        else:
+            shape, device, dtype = (*reward_spec.shape, 1), reward_spec.device, None
+        dtype = dtype if dtype is not None and dtype.is_floating_point else torch.float32
+        spec = Unbounded(shape=shape, device=device, dtype=dtype)
+        reward_spec[self.out_key] = spec.clone()
+        if self.mixes_reward:
+            reward_spec[self.extrinsic_reward_key] = reward_spec[self.reward_key].clone()
+            reward_spec[self.reward_key] = spec.clone()
+        return reward_spec
+
+    # ----------------------------------------------------------------- state
+    def _features(self, tensordict: TensorDictBase, where: str) -> Tensor:
+        nb = tensordict.batch_dims
+        parts = []
+        for key in self.observation_keys:
+            value = tensordict.get(key, None)
+            if value is None:
+                raise KeyError(
+                    f"MaxCondDivTransform: observation key {key!r} not found in the "
+                    f"{where} tensordict (keys: {list(tensordict.keys(True, True))})."
+                )
+            if not value.is_floating_point():
+                raise ValueError(
+                    f"MaxCondDivTransform: observation {key!r} has dtype {value.dtype}; "
+                    "floating observations are required (cast them first, e.g. with "
+                    "torchrl.envs.DTypeCastTransform)."
+                )
+            parts.append(value.reshape(*value.shape[:nb], -1))
+        return torch.cat(parts, -1) if len(parts) > 1 else parts[0]
+
+    def _action(self, tensordict: TensorDictBase) -> Tensor:
+        action = tensordict.get(self.action_key, None)
+        if action is None:
+            raise KeyError(
+                f"MaxCondDivTransform: action key {self.action_key!r} not found in "
+                f"the step's input tensordict (keys: {list(tensordict.keys(True, True))})."
+                " Set action_key."
+            )
+        nb = tensordict.batch_dims
+        return action.reshape(*action.shape[:nb], -1)
+
+    def _transitions(self, tensordict, next_tensordict) -> Tensor:
+        s_t = self._features(tensordict, "root")
+        a_t = self._action(tensordict).to(s_t.dtype)
+        s_next = self._features(next_tensordict, "next")
+        z = torch.cat([s_t, a_t, s_next], -1)
+        if not torch.isfinite(z).all():
+            self._raise_nonfinite(s_t, a_t, s_next)
+        return z, s_t.shape[-1] + a_t.shape[-1]
+
+    def _raise_nonfinite(self, s_t: Tensor, a_t: Tensor, s_next: Tensor):
+        if not torch.isfinite(a_t).all():
+            where = f"action {self.action_key!r}"
+        elif not torch.isfinite(s_t).all():
+            where = f"observation {self.observation_keys} at time t"
+        else:
+            where = f"observation {self.observation_keys} at time t+1"
+        raise ValueError(
+            f"MaxCondDivTransform: non-finite value (NaN or inf) in the {where}; "
+            "the intrinsic reward cannot be computed. The window was left unchanged."
+        )
+
+    def _state(self, z: Tensor, batch_shape: torch.Size) -> tuple[Tensor, Tensor]:
+        """The window buffers, created on first use; checks that they fit this batch."""
+        shape = torch.Size((*batch_shape, 2 * self.tau, z.shape[-1]))
+        if self._window.numel() == 0 and self._window.shape != shape:
+            self._window = z.new_zeros(shape)
+            self._window_len = torch.zeros(batch_shape, dtype=torch.long, device=z.device)
+        elif self._window.shape != shape:
+            raise RuntimeError(
+                f"MaxCondDivTransform holds windows shaped {tuple(self._window.shape)} "
+                f"but this step needs {tuple(shape)}: one instance serves one env of a "
+                "fixed batch size and observation size. Build one transform per env, "
+                "or call reset_window() first."
+            )
+        return self._window.to(z.dtype), self._window_len
+
+    def reset_window(self) -> None:
+        """Forgets every window, and its shape (e.g. before reuse on another env)."""
+        self._window = self._window.new_zeros(0)
+        self._window_len = self._window_len.new_zeros(0)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # The buffers are shaped lazily: take the saved shapes before loading.
+        for name in ("_window", "_window_len"):
+            value = state_dict.get(prefix + name)
+            if isinstance(value, Tensor):
+                current = getattr(self, name)
+                setattr(self, name, current.new_empty(value.shape, dtype=value.dtype))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    # ------------------------------------------------------------ the update
+    def _advance(
+        self,
+        window: Tensor,
+        lengths: Tensor,
+        z: Tensor,
+        x_dim: int,
+        done: Tensor,
+        step_mask: Tensor | None,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """One step for every env: push, divergence, empty on done. Pure."""
+        batch_shape = lengths.shape
+        n = lengths.numel()
+        window, lengths = window.reshape(n, *window.shape[-2:]), lengths.reshape(n)
+        mask = None if step_mask is None else step_mask.reshape(n, -1).any(-1)
+        window, lengths = push(window, lengths, z.reshape(n, -1), mask)
+        reward = window_divergence(
+            window,
+            lengths,
+            x_dim,
+            _DIVERGENCES[self.divergence],
+            sigma=self.sigma,
+            sigma_y=self.sigma_y,
+        )
+        ended = done.reshape(n, -1).any(-1)
+        if mask is not None:
+            ended = ended & mask
+            reward = torch.where(mask, reward, torch.zeros_like(reward))
+        lengths = torch.where(ended, torch.zeros_like(lengths), lengths)
+        if not torch.isfinite(reward).all():  # finite inputs never get here
+            raise RuntimeError(
+                "MaxCondDivTransform computed a non-finite intrinsic reward from finite "
+                "inputs; please report this with the window that produced it."
+            )
+        return (
+            reward.reshape(batch_shape),
+            window.reshape(*batch_shape, *window.shape[-2:]),
+            lengths.reshape(batch_shape),
+        )
+
+    def _done(self, next_tensordict: TensorDictBase) -> Tensor:
+        done = next_tensordict.get(self.done_key, None)
+        if done is None:
+            raise KeyError(
+                f"MaxCondDivTransform: done key {self.done_key!r} not found in the next "
+                "tensordict. Set done_key."
+            )
+        return done
+
+    def _write(self, next_tensordict: TensorDictBase, reward: Tensor) -> TensorDictBase:
+        extrinsic = next_tensordict.get(self.reward_key, None)
+        if extrinsic is not None and extrinsic.numel() == reward.numel():
+            shape = extrinsic.shape
+            dtype = extrinsic.dtype if extrinsic.is_floating_point() else torch.float32
+        else:
+            shape, dtype = (*reward.shape, 1), torch.float32
+        intrinsic = reward.reshape(shape).to(dtype)
+        next_tensordict.set(self.out_key, intrinsic)
+        if self.mixes_reward:
+            if extrinsic is None:
+                raise KeyError(
+                    f"MaxCondDivTransform: reward key {self.reward_key!r} not found in "
+                    "the next tensordict, so it cannot be replaced or mixed."
+                )
+            next_tensordict.set(self.extrinsic_reward_key, extrinsic)
+            if self.replace_reward:
+                mixed = intrinsic.clone()
+            else:
+                mixed = extrinsic.to(dtype) + self.beta * intrinsic
+            next_tensordict.set(self.reward_key, mixed)
+        return next_tensordict
+
+    # ----------------------------------------------------------------- hooks
+    def _step(
+        self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
+    ) -> TensorDictBase:
+        z, x_dim = self._transitions(tensordict, next_tensordict)
+        window, lengths = self._state(z, next_tensordict.batch_size)
+        reward, window, lengths = self._advance(
+            window,
+            lengths,
+            z,
+            x_dim,
+            self._done(next_tensordict),
+            tensordict.get("_step", None),
+        )
+        self._window, self._window_len = window, lengths
+        return self._write(next_tensordict, reward)
+
+    def _reset(
+        self, tensordict: TensorDictBase | None, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        if self._window_len.numel():
+            if tensordict is None:
+                reset = torch.ones_like(self._window_len, dtype=torch.bool)
+            else:
+                reset = _get_reset(self.reset_key, tensordict)
+                reset = reset.reshape(self._window_len.shape).to(
+                    self._window_len.device
+                )
+            self._window_len = torch.where(
+                reset, torch.zeros_like(self._window_len), self._window_len
+            )
+        return tensordict_reset
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Intrinsic rewards for a trajectory batch ``[..., T]`` (last dim = time).
+
+        Each row of the batch starts with an empty window and is processed step
+        by step exactly as in an env (windows emptied where ``done``). The
+        transform's own env-side state is not touched. Use it on collected
+        trajectories that start at an episode start, e.g. as a replay-buffer or
+        post-processing transform.
+        """
+        if tensordict.batch_dims < 1:
+            raise ValueError(
+                "MaxCondDivTransform.forward needs a tensordict with a time "
+                f"dimension (batch_size [..., T]), got {tuple(tensordict.batch_size)}."
+            )
+        next_td = tensordict.get("next", None)
+        if next_td is None:
+            raise KeyError("MaxCondDivTransform.forward needs a 'next' sub-tensordict.")
+        z, x_dim = self._transitions(tensordict, next_td)
+        done = self._done(next_td)
+        batch_shape = tensordict.batch_size[:-1]
+        window = z.new_zeros((*batch_shape, 2 * self.tau, z.shape[-1]))
+        lengths = torch.zeros(batch_shape, dtype=torch.long, device=z.device)
+        rewards = []
+        for t in range(tensordict.batch_size[-1]):
+            reward, window, lengths = self._advance(
+                window, lengths, z[..., t, :], x_dim, done[..., t, :], None
+            )
+            rewards.append(reward)
+        self._write(next_td, torch.stack(rewards, -1))
+        return tensordict
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(tau={self.tau}, sigma={self.sigma}, "
+            f"sigma_y={self.sigma_y}, observation_keys={self.observation_keys}, "
+            f"action_key={self.action_key!r}, out_key={self.out_key!r}, "
+            f"divergence={self.divergence!r})"
+        )
+
+
+def _round(value: Tensor, decimals: int) -> Tensor:
+    if not value.is_floating_point():
+        return value
+    return torch.round(value, decimals=decimals)
+
+
+class RoundTransform(UnaryTransform):
+    """Rounds observations (forward) and actions (inverse) to ``decimals`` places.
+
+    The paper's observation noise: "rounding state and action values to two
+    decimal places". Observations are rounded in the data the agent sees; actions
+    are rounded on their way to the env (the policy's own action is what the
+    rollout records). Put it *before* :class:`MaxCondDivTransform` so that the
+    window holds rounded values. Integer tensors pass through unchanged.
+
+    Args:
+        decimals: number of decimal places. Default 2.
+
+    Keyword Args:
+        observation_keys: keys rounded on the way out. Default ``["observation"]``.
+        action_keys: keys rounded on the way in. Default ``["action"]``; pass
+            ``[]`` for discrete actions.
+
+    Examples:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
+        >>> env = TransformedEnv(GymEnv("Pendulum-v1"), RoundTransform(2))
+        >>> obs = env.reset(seed=0)["observation"]
+        >>> bool(((obs * 100).round() - obs * 100).abs().max() < 1e-3)
+        True
+    """
+
+    def __init__(
+        self,
+        decimals: int = 2,
+        *,
+        observation_keys: Sequence[NestedKey] | None = None,
+        action_keys: Sequence[NestedKey] | None = None,
+    ) -> None:
+        if isinstance(decimals, bool) or not isinstance(decimals, int):
+            raise ValueError(f"decimals must be an integer, got {decimals!r}.")
+        observation_keys = (
+            ["observation"] if observation_keys is None else list(observation_keys)
+        )
+        action_keys = ["action"] if action_keys is None else list(action_keys)
+        fn = functools.partial(_round, decimals=decimals)
+        super().__init__(
+            in_keys=observation_keys,
+            out_keys=observation_keys,
+            in_keys_inv=action_keys,
+            out_keys_inv=action_keys,
+            fn=fn,
+        )
+        self.decimals = decimals
