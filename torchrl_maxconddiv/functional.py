@@ -206,7 +206,9 @@ def _check_inputs(
     }
     for name, value in named.items():
         if not isinstance(value, Tensor):
-            raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}.")
+            raise TypeError(
+                f"{name} must be a torch.Tensor, got {type(value).__name__}."
+            )
         if value.ndim < 2:
             raise ValueError(
                 f"{name} must be shaped [..., n, d], got shape {tuple(value.shape)}."

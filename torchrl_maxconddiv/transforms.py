@@ -213,11 +213,15 @@ class MaxCondDivTransform(Transform):
             )
         else:
             shape, device, dtype = (*reward_spec.shape, 1), reward_spec.device, None
-        dtype = dtype if dtype is not None and dtype.is_floating_point else torch.float32
+        dtype = (
+            dtype if dtype is not None and dtype.is_floating_point else torch.float32
+        )
         spec = Unbounded(shape=shape, device=device, dtype=dtype)
         reward_spec[self.out_key] = spec.clone()
         if self.mixes_reward:
-            reward_spec[self.extrinsic_reward_key] = reward_spec[self.reward_key].clone()
+            reward_spec[self.extrinsic_reward_key] = reward_spec[
+                self.reward_key
+            ].clone()
             reward_spec[self.reward_key] = spec.clone()
         return reward_spec
 
@@ -276,9 +280,12 @@ class MaxCondDivTransform(Transform):
     def _state(self, z: Tensor, batch_shape: torch.Size) -> tuple[Tensor, Tensor]:
         """The window buffers, created on first use; checks that they fit this batch."""
         shape = torch.Size((*batch_shape, 2 * self.tau, z.shape[-1]))
-        if self._window.numel() == 0 and self._window.shape != shape:
+        if self._window.shape != shape and not self._window_len.any():
+            # nothing is held yet (or every window is empty): (re)shape freely
             self._window = z.new_zeros(shape)
-            self._window_len = torch.zeros(batch_shape, dtype=torch.long, device=z.device)
+            self._window_len = torch.zeros(
+                batch_shape, dtype=torch.long, device=z.device
+            )
         elif self._window.shape != shape:
             raise RuntimeError(
                 f"MaxCondDivTransform holds windows shaped {tuple(self._window.shape)} "
@@ -399,6 +406,14 @@ class MaxCondDivTransform(Transform):
                 reset = torch.ones_like(self._window_len, dtype=torch.bool)
             else:
                 reset = _get_reset(self.reset_key, tensordict)
+                if reset.numel() != self._window_len.numel():
+                    if not reset.all():
+                        raise RuntimeError(
+                            "MaxCondDivTransform: partial reset of shape "
+                            f"{tuple(reset.shape)} for windows of batch shape "
+                            f"{tuple(self._window_len.shape)}."
+                        )
+                    reset = torch.ones_like(self._window_len, dtype=torch.bool)
                 reset = reset.reshape(self._window_len.shape).to(
                     self._window_len.device
                 )
