@@ -1,4 +1,4 @@
-"""MaxCondDivTransform and RoundTransform: TorchRL's transform checklist and semantics."""
+"""MaxCondDivTransform: TorchRL's transform checklist and the window semantics."""
 
 from __future__ import annotations
 

@@ -93,7 +93,7 @@ def ccsd(
         y_former: conditioned variable of the former samples, ``[..., n_f, d_y]``.
         x_current: conditioning variable of the current samples, ``[..., n_c, d_x]``.
         y_current: conditioned variable of the current samples, ``[..., n_c, d_y]``.
-        sigma: Gaussian kernel width on ``x`` (and on ``y`` unless ``sigma_y`` is given).
+        sigma: Gaussian kernel width on ``x`` (and on ``y`` unless ``sigma_y``).
 
     Keyword Args:
         sigma_y: kernel width on ``y``. Defaults to ``sigma``.

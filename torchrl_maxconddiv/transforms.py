@@ -1,4 +1,4 @@
-"""TorchRL transforms: the MaxCondDiv intrinsic reward and the paper's rounding noise."""
+"""TorchRL transforms: the MaxCondDiv intrinsic reward, the paper's rounding noise."""
 
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ _DIVERGENCES = {"conditional": ccsd, "joint": joint_csd}
 
 
 class MaxCondDivTransform(Transform):
-    r"""Writes the MaxCondDiv intrinsic reward (conditional CS divergence) after every step.
+    r"""Writes the MaxCondDiv intrinsic reward (conditional CS divergence) at each step.
 
     For each env of the batch the transform keeps the current episode's last
     ``2 * tau`` transitions :math:`(s_t, a_t, s_{t+1})`. At every step it
@@ -82,7 +82,9 @@ class MaxCondDivTransform(Transform):
 
     Examples:
         >>> from torchrl.envs import GymEnv, TransformedEnv
-        >>> env = TransformedEnv(GymEnv("MountainCar-v0"), MaxCondDivTransform(tau=200, sigma=0.1))
+        >>> env = TransformedEnv(
+        ...     GymEnv("MountainCar-v0"), MaxCondDivTransform(tau=200, sigma=0.1)
+        ... )
         >>> _ = env.set_seed(0)
         >>> rollout = env.rollout(5)
         >>> rollout["next", "intrinsic_reward"].shape
@@ -238,7 +240,8 @@ class MaxCondDivTransform(Transform):
                 )
             if not value.is_floating_point():
                 raise ValueError(
-                    f"MaxCondDivTransform: observation {key!r} has dtype {value.dtype}; "
+                    f"MaxCondDivTransform: observation {key!r} has dtype "
+                    f"{value.dtype}; "
                     "floating observations are required (cast them first, e.g. with "
                     "torchrl.envs.DTypeCastTransform)."
                 )
@@ -250,8 +253,8 @@ class MaxCondDivTransform(Transform):
         if action is None:
             raise KeyError(
                 f"MaxCondDivTransform: action key {self.action_key!r} not found in "
-                f"the step's input tensordict (keys: {list(tensordict.keys(True, True))})."
-                " Set action_key."
+                "the step's input tensordict (keys: "
+                f"{list(tensordict.keys(True, True))}). Set action_key."
             )
         nb = tensordict.batch_dims
         return action.reshape(*action.shape[:nb], -1)
@@ -340,8 +343,8 @@ class MaxCondDivTransform(Transform):
         lengths = torch.where(ended, torch.zeros_like(lengths), lengths)
         if not torch.isfinite(reward).all():  # finite inputs never get here
             raise RuntimeError(
-                "MaxCondDivTransform computed a non-finite intrinsic reward from finite "
-                "inputs; please report this with the window that produced it."
+                "MaxCondDivTransform computed a non-finite intrinsic reward from "
+                "finite inputs; please report this with the window that produced it."
             )
         return (
             reward.reshape(batch_shape),
@@ -353,8 +356,8 @@ class MaxCondDivTransform(Transform):
         done = next_tensordict.get(self.done_key, None)
         if done is None:
             raise KeyError(
-                f"MaxCondDivTransform: done key {self.done_key!r} not found in the next "
-                "tensordict. Set done_key."
+                f"MaxCondDivTransform: done key {self.done_key!r} not found in the "
+                "next tensordict. Set done_key."
             )
         return done
 
