@@ -45,9 +45,10 @@ def log_gaussian_kernel(a: Tensor, b: Tensor, sigma: float) -> Tensor:
 
     Examples:
         >>> a = torch.tensor([[0.0, 0.0], [3.0, 4.0]])
-        >>> log_gaussian_kernel(a, a, sigma=1.0)
-        tensor([[  0.0000, -12.5000],
-                [-12.5000,   0.0000]])
+        >>> b = torch.tensor([[0.0, 1.0]])
+        >>> log_gaussian_kernel(a, b, sigma=1.0)
+        tensor([[-0.5000],
+                [-9.0000]])
     """
     dist = torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist")
     return dist.square().mul(-0.5 / sigma**2)
