@@ -2,36 +2,49 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
 def gram(a: np.ndarray, b: np.ndarray, sigma: float) -> np.ndarray:
-    """K[j, i] = exp(-|a_j - b_i|^2 / (2 sigma^2)), by plain loops."""
-    out = np.empty((len(a), len(b)))
-    for j in range(len(a)):
-        for i in range(len(b)):
-            out[j, i] = np.exp(-np.sum((a[j] - b[i]) ** 2) / (2 * sigma**2))
+    """Gaussian Gram matrix, entry (j, i) = exp(-||a_j - b_i||^2 / (2 sigma^2))."""
+    out = np.empty((a.shape[0], b.shape[0]))
+    for j in range(a.shape[0]):
+        for i in range(b.shape[0]):
+            out[j, i] = math.exp(-np.sum((a[j] - b[i]) ** 2) / (2.0 * sigma**2))
     return out
 
 
-def ccsd_reference(xf, yf, xc, yc, sigma: float, sigma_y: float | None = None):
-    """log S_f + log S_c - log X_fc - log X_cf, straight from the definition."""
+def ccsd_reference(xf, yf, xc, yc, sigma, sigma_y=None):
+    """log S_f + log S_c - log X_fc - log X_cf for [n, d] arrays, by plain sums."""
     sigma_y = sigma if sigma_y is None else sigma_y
     xf, yf, xc, yc = (np.asarray(v, dtype=np.float64) for v in (xf, yf, xc, yc))
-    k_ff, k_cc, k_fc = gram(xf, xf, sigma), gram(xc, xc, sigma), gram(xf, xc, sigma)
-    l_ff, l_cc = gram(yf, yf, sigma_y), gram(yc, yc, sigma_y)
-    l_fc = gram(yf, yc, sigma_y)
-    s_f = sum((k_ff[j] * l_ff[j]).sum() / k_ff[j].sum() ** 2 for j in range(len(xf)))
-    s_c = sum((k_cc[j] * l_cc[j]).sum() / k_cc[j].sum() ** 2 for j in range(len(xc)))
-    x_fc = sum(
-        (k_fc[j] * l_fc[j]).sum() / (k_ff[j].sum() * k_fc[j].sum())
-        for j in range(len(xf))
-    )
-    x_cf = sum(
-        (k_fc[:, j] * l_fc[:, j]).sum() / (k_cc[j].sum() * k_fc[:, j].sum())
-        for j in range(len(xc))
-    )
-    return np.log(s_f) + np.log(s_c) - np.log(x_fc) - np.log(x_cf)
+    k_ff, k_cc = gram(xf, xf, sigma), gram(xc, xc, sigma)
+    k_fc, k_cf = gram(xf, xc, sigma), gram(xc, xf, sigma)
+    kl_ff = k_ff * gram(yf, yf, sigma_y)
+    kl_cc = k_cc * gram(yc, yc, sigma_y)
+    kl_fc = k_fc * gram(yf, yc, sigma_y)
+    kl_cf = k_cf * gram(yc, yf, sigma_y)
+    n_f, n_c = xf.shape[0], xc.shape[0]
+    s_f = sum(kl_ff[j].sum() / k_ff[j].sum() ** 2 for j in range(n_f))
+    s_c = sum(kl_cc[j].sum() / k_cc[j].sum() ** 2 for j in range(n_c))
+    x_fc = sum(kl_fc[j].sum() / (k_ff[j].sum() * k_fc[j].sum()) for j in range(n_f))
+    x_cf = sum(kl_cf[j].sum() / (k_cc[j].sum() * k_cf[j].sum()) for j in range(n_c))
+    terms = np.array([s_f, s_c, x_fc, x_cf])
+    assert np.all(np.isfinite(terms)) and np.all(terms > 0), "reference underflow"
+    return math.log(s_f) + math.log(s_c) - math.log(x_fc) - math.log(x_cf)
+
+
+def joint_csd_reference(xf, yf, xc, yc, sigma, sigma_y=None):
+    """log sum G_ff + log sum G_cc - 2 log sum G_fc, G = K * L, by plain sums."""
+    sigma_y = sigma if sigma_y is None else sigma_y
+    g_ff = gram(xf, xf, sigma) * gram(yf, yf, sigma_y)
+    g_cc = gram(xc, xc, sigma) * gram(yc, yc, sigma_y)
+    g_fc = gram(xf, xc, sigma) * gram(yf, yc, sigma_y)
+    sums = np.array([g_ff.sum(), g_cc.sum(), g_fc.sum()])
+    assert np.all(np.isfinite(sums)) and np.all(sums > 0), "reference underflow"
+    return math.log(g_ff.sum()) + math.log(g_cc.sum()) - 2.0 * math.log(g_fc.sum())
 
 
 def window_rewards(obs, action, next_obs, done, tau, sigma, sigma_y=None):

@@ -1,9 +1,10 @@
 """Tests of ``torchrl_maxconddiv.functional``: ccsd, joint_csd, log_gaussian_kernel.
 
-The float64 references below are the estimators' plain formulas (explicit Gram
-matrices, ``exp`` and Python sums over rows), written independently of the
-log-domain implementation under test. The data are scaled to the kernel widths so
-that no kernel entry the references need underflows in float64.
+The float64 references (``tests/reference.py``) are the estimators' plain
+formulas (explicit Gram matrices, ``exp`` and Python sums over rows), written
+independently of the log-domain implementation under test. The data are scaled
+to the kernel widths so that no kernel entry the references need underflows in
+float64.
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from reference import ccsd_reference as _ref_ccsd_2d
+from reference import joint_csd_reference as _ref_joint_2d
 
 from torchrl_maxconddiv.functional import ccsd, joint_csd, log_gaussian_kernel
 
@@ -30,41 +33,6 @@ RTOL = {torch.float32: 2e-3, torch.float64: 1e-6}
 # ---------------------------------------------------------------------------
 # Independent float64 references
 # ---------------------------------------------------------------------------
-
-
-def _gram(a: np.ndarray, b: np.ndarray, sigma: float) -> np.ndarray:
-    """Gaussian Gram matrix, entry (j, i) = exp(-||a_j - b_i||^2 / (2 sigma^2))."""
-    out = np.empty((a.shape[0], b.shape[0]))
-    for j in range(a.shape[0]):
-        for i in range(b.shape[0]):
-            out[j, i] = math.exp(-np.sum((a[j] - b[i]) ** 2) / (2.0 * sigma**2))
-    return out
-
-
-def _ref_ccsd_2d(xf, yf, xc, yc, sigma, sigma_y):
-    k_ff, k_cc = _gram(xf, xf, sigma), _gram(xc, xc, sigma)
-    k_fc, k_cf = _gram(xf, xc, sigma), _gram(xc, xf, sigma)
-    kl_ff = k_ff * _gram(yf, yf, sigma_y)
-    kl_cc = k_cc * _gram(yc, yc, sigma_y)
-    kl_fc = k_fc * _gram(yf, yc, sigma_y)
-    kl_cf = k_cf * _gram(yc, yf, sigma_y)
-    n_f, n_c = xf.shape[0], xc.shape[0]
-    s_f = sum(kl_ff[j].sum() / k_ff[j].sum() ** 2 for j in range(n_f))
-    s_c = sum(kl_cc[j].sum() / k_cc[j].sum() ** 2 for j in range(n_c))
-    x_fc = sum(kl_fc[j].sum() / (k_ff[j].sum() * k_fc[j].sum()) for j in range(n_f))
-    x_cf = sum(kl_cf[j].sum() / (k_cc[j].sum() * k_cf[j].sum()) for j in range(n_c))
-    terms = np.array([s_f, s_c, x_fc, x_cf])
-    assert np.all(np.isfinite(terms)) and np.all(terms > 0), "reference underflow"
-    return math.log(s_f) + math.log(s_c) - math.log(x_fc) - math.log(x_cf)
-
-
-def _ref_joint_2d(xf, yf, xc, yc, sigma, sigma_y):
-    g_ff = _gram(xf, xf, sigma) * _gram(yf, yf, sigma_y)
-    g_cc = _gram(xc, xc, sigma) * _gram(yc, yc, sigma_y)
-    g_fc = _gram(xf, xc, sigma) * _gram(yf, yc, sigma_y)
-    sums = np.array([g_ff.sum(), g_cc.sum(), g_fc.sum()])
-    assert np.all(np.isfinite(sums)) and np.all(sums > 0), "reference underflow"
-    return math.log(g_ff.sum()) + math.log(g_cc.sum()) - 2.0 * math.log(g_fc.sum())
 
 
 def _reference(ref_2d, xf, yf, xc, yc, sigma, sigma_y=None):
@@ -512,7 +480,24 @@ class TestLogGaussianKernel:
         assert torch.equal(got, got.mT)
         assert torch.all(got.diagonal(dim1=-2, dim2=-1) == 0.0)
 
-    def test_docstring_example(self):
+    def test_hand_computed_values(self):
         a = torch.tensor([[0.0, 0.0], [3.0, 4.0]])
         expected = torch.tensor([[0.0, -12.5], [-12.5, 0.0]])
         torch.testing.assert_close(log_gaussian_kernel(a, a, sigma=1.0), expected)
+        b = torch.tensor([[0.0, 1.0]])  # the docstring's example
+        expected = torch.tensor([[-0.5], [-9.0]])
+        torch.testing.assert_close(log_gaussian_kernel(a, b, sigma=1.0), expected)
+        torch.testing.assert_close(log_gaussian_kernel(a, b, sigma=2.0), expected / 4)
+
+
+@pytest.mark.parametrize("fn", [ccsd, joint_csd], ids=["ccsd", "joint_csd"])
+@pytest.mark.parametrize(
+    "dtype, shift", [(torch.float32, 1.9e19), (torch.float64, 1.4e154)]
+)
+def test_finite_where_squared_distances_overflow(fn, dtype, shift):
+    # |shift|^2 overflows the dtype: the log-kernel is floored, not -inf.
+    gen = torch.Generator().manual_seed(_seed("overflow", dtype))
+    xf, yf, xc, yc = _halves(gen, (2,), 4, 3, 2, 2, dtype)
+    got = fn(xf, yf, xc + shift, yc + shift)
+    assert torch.isfinite(got).all() and (got > 0).all(), got
+    assert (fn(xf, yf, xf.clone(), yf.clone()) == 0).all()

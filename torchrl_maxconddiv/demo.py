@@ -31,7 +31,9 @@ def make_env(tau: int = 200, sigma: float = 0.1) -> TransformedEnv:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=1000, help="rollout length")
-    parser.add_argument("--tau", type=int, default=200, help="half window (2 tau = 400)")
+    parser.add_argument(
+        "--tau", type=int, default=200, help="half window (2 tau = 400)"
+    )
     parser.add_argument("--sigma", type=float, default=0.1, help="kernel width")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)

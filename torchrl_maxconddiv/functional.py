@@ -38,6 +38,10 @@ def log_gaussian_kernel(a: Tensor, b: Tensor, sigma: float) -> Tensor:
     Returns:
         ``[..., n, m]``: entry ``(j, i)`` is the log-kernel between ``a_j`` and ``b_i``.
 
+    Entries are floored at ``finfo.min / 64`` instead of overflowing to ``-inf``
+    (points more than ~1e19 sigma apart in float32), so that the estimators below
+    stay finite for every finite input.
+
     Distances are computed pair by pair, never through the expansion
     ``|a|^2 + |b|^2 - 2 a.b``: this costs a little speed but has no cancellation
     error far from the origin, and gives bit-identical blocks for identical inputs
@@ -51,7 +55,10 @@ def log_gaussian_kernel(a: Tensor, b: Tensor, sigma: float) -> Tensor:
                 [-9.0000]])
     """
     dist = torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist")
-    return dist.square().mul(-0.5 / sigma**2)
+    log_k = dist.square().mul(-0.5 / sigma**2)
+    # Beyond ~1e19 sigma (float32) the square overflows to -inf, and -inf - -inf
+    # would give NaN downstream: floor at a finite value (exp of it is 0 anyway).
+    return log_k.clamp_min(torch.finfo(log_k.dtype).min / 64)
 
 
 def ccsd(
