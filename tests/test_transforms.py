@@ -8,14 +8,18 @@ import numpy as np
 import pytest
 import torch
 from envs_for_tests import DriftEnv
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from reference import window_rewards
 from tensordict import TensorDict
+from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import (
     Compose,
     GymEnv,
     ParallelEnv,
+    RenameTransform,
     SerialEnv,
     StepCounter,
     TransformedEnv,
@@ -50,7 +54,12 @@ def make_batched(cls, transform_inside: bool):
 
 
 def assert_matches_reference(
-    data, tau=TAU, sigma=SIGMA, sigma_y=None, key="intrinsic_reward"
+    data,
+    tau=TAU,
+    sigma=SIGMA,
+    sigma_y=None,
+    key="intrinsic_reward",
+    degenerate_ok=False,
 ):
     """Compares the rewards of data [..., T] with the loop over its own triplets."""
     data = data.reshape(-1, data.shape[-1])
@@ -66,7 +75,8 @@ def assert_matches_reference(
         )
         got = row["next", key].squeeze(-1).double().numpy()
         np.testing.assert_allclose(got, expected, rtol=2e-3, atol=1e-6)
-        assert (np.abs(expected) > 1e-3).mean() > 0.5, "test data too degenerate"
+        if not degenerate_ok:
+            assert (np.abs(expected) > 1e-3).mean() > 0.5, "test data too degenerate"
 
 
 def window_sized_keys(data, tau=TAU):
@@ -156,6 +166,54 @@ class TestMaxCondDivTransform:
         torch.testing.assert_close(
             a["next", "intrinsic_reward"], b["next", "intrinsic_reward"]
         )
+
+    @settings(max_examples=12, deadline=None)
+    @given(
+        tau=st.integers(1, 5),
+        lengths=st.lists(st.integers(1, 12), min_size=1, max_size=3),
+        steps=st.integers(1, 30),
+        seed=st.integers(0, 2**16),
+    )
+    def test_property_matches_reference(self, tau, lengths, steps, seed):
+        fns = [
+            functools.partial(DriftEnv, max_steps=k, seed=seed + i)
+            for i, k in enumerate(lengths)
+        ]
+        env = TransformedEnv(SerialEnv(len(fns), fns), MaxCondDivTransform(tau, 2.0))
+        torch.manual_seed(seed)
+        data = env.rollout(steps, break_when_any_done=False)
+        assert_matches_reference(data, tau, 2.0, degenerate_ok=True)
+
+    def test_nested_keys_and_explicit_partial_reset(self):
+        env = TransformedEnv(
+            SerialEnv(2, [DriftEnv, DriftEnv]),
+            Compose(
+                RenameTransform(["observation"], [("agent", "obs")]),
+                MaxCondDivTransform(
+                    TAU,
+                    SIGMA,
+                    observation_keys=[("agent", "obs")],
+                    out_key=("agent", "r_int"),
+                ),
+            ),
+        )
+        check_env_specs(env)
+        td = env.reset()
+        for _ in range(3):
+            td = env.rand_step(td)
+            assert ("next", "agent", "r_int") in td.keys(True)
+            td = td["next"].exclude(("agent", "r_int"), "reward")
+        transform = env.transform[-1]
+        env.reset(td.set("_reset", torch.tensor([[True], [False]])))
+        assert transform._window_len.tolist() == [0, 3]
+
+    def test_transform_model(self):
+        env = make_env(max_steps=9)
+        data = env.rollout(20, break_when_any_done=False)
+        expected = data["next", "intrinsic_reward"].clone()
+        model = TensorDictSequential(MaxCondDivTransform(TAU, SIGMA))
+        out = model(data.exclude(("next", "intrinsic_reward")))
+        torch.testing.assert_close(out["next", "intrinsic_reward"], expected)
 
     # ------------------------------------------------------ data contents
     def test_rollout_holds_no_window(self):
