@@ -16,10 +16,12 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform, UnaryTransform
 from torchrl.envs.transforms.utils import _get_reset
 
+from torchrl_maxconddiv import incremental as inc
+from torchrl_maxconddiv.batched import Carry, trajectory_ccsd
 from torchrl_maxconddiv.functional import ccsd, joint_csd
-from torchrl_maxconddiv.window import push, window_divergence
+from torchrl_maxconddiv.window import window_divergence
 
-__all__ = ["MaxCondDivTransform", "RoundTransform"]
+__all__ = ["MaxCondDivPostProc", "MaxCondDivTransform", "RoundTransform"]
 
 _DIVERGENCES = {"conditional": ccsd, "joint": joint_csd}
 
@@ -111,6 +113,7 @@ class MaxCondDivTransform(Transform):
         done_key: NestedKey = "done",
         reset_key: NestedKey | None = None,
         divergence: Literal["conditional", "joint"] = "conditional",
+        method: Literal["incremental", "exact"] | None = None,
     ) -> None:
         if isinstance(tau, bool) or not isinstance(tau, int) or tau < 1:
             raise ValueError(f"tau must be an integer >= 1, got {tau!r}.")
@@ -157,8 +160,24 @@ class MaxCondDivTransform(Transform):
         self.divergence = divergence
         self._reset_key = None if reset_key is None else unravel_key(reset_key)
         # Lazily shaped at the first step: [*batch, 2 tau, d_z] and [*batch].
-        self.register_buffer("_window", torch.zeros(0))
-        self.register_buffer("_window_len", torch.zeros(0, dtype=torch.long))
+        if method is None:
+            method = "incremental" if divergence == "conditional" else "exact"
+        if method not in ("incremental", "exact"):
+            raise ValueError(
+                f"method must be 'incremental' or 'exact', got {method!r}."
+            )
+        if method == "incremental" and divergence != "conditional":
+            raise ValueError(
+                "method='incremental' computes the conditional divergence only; "
+                "use method='exact' with divergence='joint'."
+            )
+        self.method = method
+        # Lazily shaped at the first step (see _state): the ring-buffer window
+        # [*batch, 2 tau, d], its length and start [*batch], and the row sums
+        # [*batch, 4, 2 tau] of the incremental estimator.
+        for name in self._STATE:
+            dtype = torch.long if name in ("_window_len", "_window_start") else None
+            self.register_buffer(name, torch.zeros(0, dtype=dtype))
 
     # ------------------------------------------------------------------ keys
     @property
@@ -280,32 +299,58 @@ class MaxCondDivTransform(Transform):
             "the intrinsic reward cannot be computed. The window was left unchanged."
         )
 
-    def _state(self, z: Tensor, batch_shape: torch.Size) -> tuple[Tensor, Tensor]:
-        """The window buffers, created on first use; checks that they fit this batch."""
-        shape = torch.Size((*batch_shape, 2 * self.tau, z.shape[-1]))
-        if self._window.shape != shape and not self._window_len.any():
+    # buffer name of each field of incremental.SlidingState, in field order
+    _STATE = tuple(
+        {
+            "window": "_window",
+            "start": "_window_start",
+            "length": "_window_len",
+            "mant": "_row_mant",
+            "scale": "_row_scale",
+        }[field]
+        for field in inc.SlidingState._fields
+    )
+
+    def _state(self, z: Tensor, batch_shape: torch.Size) -> inc.SlidingState:
+        """The window state flattened to ``[N, ...]``, created on first use."""
+        width = 2 * self.tau
+        shape = torch.Size((*batch_shape, width, z.shape[-1]))
+        if self._window.shape != shape:
+            if self._window_len.any():
+                raise RuntimeError(
+                    "MaxCondDivTransform holds windows shaped "
+                    f"{tuple(self._window.shape)} but this step needs {tuple(shape)}: "
+                    "one instance serves one env of a fixed batch size and "
+                    "observation size. Build one transform per env, or call "
+                    "reset_window() first."
+                )
             # nothing is held yet (or every window is empty): (re)shape freely
-            self._window = z.new_zeros(shape)
-            self._window_len = torch.zeros(
-                batch_shape, dtype=torch.long, device=z.device
+            fresh = inc.init_state(
+                batch_shape.numel(), width, z.shape[-1], device=z.device
             )
-        elif self._window.shape != shape:
-            raise RuntimeError(
-                f"MaxCondDivTransform holds windows shaped {tuple(self._window.shape)} "
-                f"but this step needs {tuple(shape)}: one instance serves one env of a "
-                "fixed batch size and observation size. Build one transform per env, "
-                "or call reset_window() first."
+            self._store(fresh, batch_shape)
+        n = batch_shape.numel()
+        return inc.SlidingState(
+            *(
+                getattr(self, name).reshape(
+                    n, *getattr(self, name).shape[len(batch_shape) :]
+                )
+                for name in self._STATE
             )
-        return self._window.to(z.dtype), self._window_len
+        )
+
+    def _store(self, state: inc.SlidingState, batch_shape: torch.Size) -> None:
+        for name, value in zip(self._STATE, state, strict=True):
+            setattr(self, name, value.reshape((*batch_shape, *value.shape[1:])))
 
     def reset_window(self) -> None:
         """Forgets every window, and its shape (e.g. before reuse on another env)."""
-        self._window = self._window.new_zeros(0)
-        self._window_len = self._window_len.new_zeros(0)
+        for name in self._STATE:
+            setattr(self, name, getattr(self, name).new_zeros(0))
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # The buffers are shaped lazily: take the saved shapes before loading.
-        for name in ("_window", "_window_len"):
+        for name in self._STATE:
             value = state_dict.get(prefix + name)
             if isinstance(value, Tensor):
                 current = getattr(self, name)
@@ -315,42 +360,39 @@ class MaxCondDivTransform(Transform):
     # ------------------------------------------------------------ the update
     def _advance(
         self,
-        window: Tensor,
-        lengths: Tensor,
+        state: inc.SlidingState,
         z: Tensor,
         x_dim: int,
         done: Tensor,
         step_mask: Tensor | None,
-    ) -> tuple[Tensor, Tensor, Tensor]:
-        """One step for every env: push, divergence, empty on done. Pure."""
-        batch_shape = lengths.shape
-        n = lengths.numel()
-        window, lengths = window.reshape(n, *window.shape[-2:]), lengths.reshape(n)
+    ) -> tuple[inc.SlidingState, Tensor]:
+        """One step for ``N`` envs: push, divergence, empty on done. Pure."""
+        n = state.length.numel()
         mask = None if step_mask is None else step_mask.reshape(n, -1).any(-1)
-        window, lengths = push(window, lengths, z.reshape(n, -1), mask)
-        reward = window_divergence(
-            window,
-            lengths,
-            x_dim,
-            _DIVERGENCES[self.divergence],
-            sigma=self.sigma,
-            sigma_y=self.sigma_y,
+        state, reward = inc.step(
+            state, z.reshape(n, -1), x_dim, self.sigma, self.sigma_y, step_mask=mask
         )
+        if self.method == "exact":
+            window, lengths = inc.window_view(state)
+            if mask is not None:
+                lengths = torch.where(mask, lengths, torch.zeros_like(lengths))
+            reward = window_divergence(
+                window,
+                lengths,
+                x_dim,
+                _DIVERGENCES[self.divergence],
+                sigma=self.sigma,
+                sigma_y=self.sigma_y,
+            )
         ended = done.reshape(n, -1).any(-1)
         if mask is not None:
             ended = ended & mask
-            reward = torch.where(mask, reward, torch.zeros_like(reward))
-        lengths = torch.where(ended, torch.zeros_like(lengths), lengths)
         if not torch.isfinite(reward).all():  # finite inputs never get here
             raise RuntimeError(
                 "MaxCondDivTransform computed a non-finite intrinsic reward from "
                 "finite inputs; please report this with the window that produced it."
             )
-        return (
-            reward.reshape(batch_shape),
-            window.reshape(*batch_shape, *window.shape[-2:]),
-            lengths.reshape(batch_shape),
-        )
+        return inc.end_episodes(state, ended), reward
 
     def _done(self, next_tensordict: TensorDictBase) -> Tensor:
         done = next_tensordict.get(self.done_key, None)
@@ -388,18 +430,17 @@ class MaxCondDivTransform(Transform):
     def _step(
         self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
     ) -> TensorDictBase:
+        batch_shape = next_tensordict.batch_size
         z, x_dim = self._transitions(tensordict, next_tensordict)
-        window, lengths = self._state(z, next_tensordict.batch_size)
-        reward, window, lengths = self._advance(
-            window,
-            lengths,
+        state, reward = self._advance(
+            self._state(z, batch_shape),
             z,
             x_dim,
             self._done(next_tensordict),
             tensordict.get("_step", None),
         )
-        self._window, self._window_len = window, lengths
-        return self._write(next_tensordict, reward)
+        self._store(state, batch_shape)
+        return self._write(next_tensordict, reward.reshape(batch_shape))
 
     def _reset(
         self, tensordict: TensorDictBase | None, tensordict_reset: TensorDictBase
@@ -428,33 +469,46 @@ class MaxCondDivTransform(Transform):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Intrinsic rewards for a trajectory batch ``[..., T]`` (last dim = time).
 
-        Each row of the batch starts with an empty window and is processed step
-        by step exactly as in an env (windows emptied where ``done``). The
-        transform's own env-side state is not touched. Use it on collected
-        trajectories that start at an episode start, e.g. as a replay-buffer or
-        post-processing transform.
+        Each row of the batch starts with an empty window and gets, at every step,
+        exactly the reward the env-side transform would give (windows emptied
+        where ``done``), all steps at once (:mod:`torchrl_maxconddiv.batched`).
+        The env-side state is not touched. Use it on trajectories that start at
+        an episode start, e.g. as a replay-buffer transform; to carry windows
+        across consecutive collector batches use :class:`MaxCondDivPostProc`.
         """
+        z, x_dim, done, next_td = self._trajectory_inputs(tensordict)
+        reward, _ = self._trajectory_rewards(z, done, x_dim, None)
+        self._write(next_td, reward.reshape(tensordict.batch_size))
+        return tensordict
+
+    def _trajectory_inputs(self, tensordict: TensorDictBase):
         if tensordict.batch_dims < 1:
             raise ValueError(
-                "MaxCondDivTransform.forward needs a tensordict with a time "
-                f"dimension (batch_size [..., T]), got {tuple(tensordict.batch_size)}."
+                f"{type(self).__name__} needs a tensordict with a time dimension "
+                f"(batch_size [..., T]), got {tuple(tensordict.batch_size)}."
             )
         next_td = tensordict.get("next", None)
         if next_td is None:
-            raise KeyError("MaxCondDivTransform.forward needs a 'next' sub-tensordict.")
+            raise KeyError(f"{type(self).__name__} needs a 'next' sub-tensordict.")
         z, x_dim = self._transitions(tensordict, next_td)
-        done = self._done(next_td)
-        batch_shape = tensordict.batch_size[:-1]
-        window = z.new_zeros((*batch_shape, 2 * self.tau, z.shape[-1]))
-        lengths = torch.zeros(batch_shape, dtype=torch.long, device=z.device)
-        rewards = []
-        for t in range(tensordict.batch_size[-1]):
-            reward, window, lengths = self._advance(
-                window, lengths, z[..., t, :], x_dim, done[..., t, :], None
+        n = tensordict.batch_size[:-1].numel()
+        t_len = tensordict.batch_size[-1]
+        done = self._done(next_td).reshape(n, t_len, -1).any(-1)
+        return z.reshape(n, t_len, -1), x_dim, done, next_td
+
+    def _trajectory_rewards(
+        self, z: Tensor, done: Tensor, x_dim: int, carry: Carry | None
+    ) -> tuple[Tensor, Carry | None]:
+        if self.divergence == "conditional":
+            return trajectory_ccsd(
+                z, done, x_dim, self.tau, self.sigma, self.sigma_y, carry=carry
             )
+        state = inc.init_state(z.shape[0], 2 * self.tau, z.shape[-1], device=z.device)
+        rewards = []
+        for t in range(z.shape[1]):
+            state, reward = self._advance(state, z[:, t], x_dim, done[:, t], None)
             rewards.append(reward)
-        self._write(next_td, torch.stack(rewards, -1))
-        return tensordict
+        return torch.stack(rewards, -1), None
 
     def __repr__(self) -> str:
         return (
@@ -463,6 +517,74 @@ class MaxCondDivTransform(Transform):
             f"action_key={self.action_key!r}, out_key={self.out_key!r}, "
             f"divergence={self.divergence!r})"
         )
+
+
+class MaxCondDivPostProc(MaxCondDivTransform):
+    """MaxCondDiv rewards computed on collected batches instead of at each step.
+
+    Give it to a collector as ``postproc``, with an env that does *not* carry a
+    :class:`MaxCondDivTransform`: each batch ``[B, T]`` (``B`` envs, ``T`` steps)
+    gets, at every step, exactly the reward the env-side transform would have
+    written, computed for all steps at once (:mod:`torchrl_maxconddiv.batched`),
+    the form that pays off on a GPU. Each env's last ``2 tau - 1`` transitions are
+    carried from one batch to the next, so consecutive batches of the same envs
+    must come in order (``Collector``, or ``MultiSyncCollector`` with
+    ``cat_results="stack"``). The carry is module state: it is saved by
+    :meth:`state_dict`; :meth:`reset_carry` forgets it.
+
+    Arguments are those of :class:`MaxCondDivTransform` (conditional divergence
+    only). The policy does not see the intrinsic reward during collection, which
+    on-policy algorithms (PPO) do not need.
+
+    Examples:
+        >>> from torchrl.collectors import Collector
+        >>> from torchrl.envs import GymEnv
+        >>> postproc = MaxCondDivPostProc(tau=50, sigma=1.0)
+        >>> collector = Collector(
+        ...     GymEnv("Pendulum-v1"), None, frames_per_batch=64, total_frames=128,
+        ...     postproc=postproc,
+        ... )
+        >>> [batch["next", "intrinsic_reward"].shape for batch in collector]
+        [torch.Size([64, 1]), torch.Size([64, 1])]
+        >>> collector.shutdown()
+    """
+
+    def __init__(self, tau: int, sigma: float = 1.0, **kwargs) -> None:
+        if kwargs.get("divergence", "conditional") != "conditional":
+            raise ValueError("MaxCondDivPostProc supports divergence='conditional'.")
+        super().__init__(tau, sigma, **kwargs)
+        self.register_buffer("_carry_history", torch.zeros(0))
+        self.register_buffer("_carry_len", torch.zeros(0, dtype=torch.long))
+
+    def reset_carry(self) -> None:
+        """Forgets the carried windows: the next batch starts every env afresh."""
+        self._carry_history = self._carry_history.new_zeros(0)
+        self._carry_len = self._carry_len.new_zeros(0)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        for name in ("_carry_history", "_carry_len"):
+            value = state_dict.get(prefix + name)
+            if isinstance(value, Tensor):
+                current = getattr(self, name)
+                setattr(self, name, current.new_empty(value.shape, dtype=value.dtype))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        z, x_dim, done, next_td = self._trajectory_inputs(tensordict)
+        n_rows, dim = z.shape[0], z.shape[-1]
+        carry = None
+        if self._carry_history.shape == (n_rows, 2 * self.tau - 1, dim):
+            carry = Carry(self._carry_history, self._carry_len)
+        elif self._carry_len.any():
+            raise RuntimeError(
+                f"MaxCondDivPostProc carries windows for {self._carry_len.numel()} "
+                f"envs but got a batch of {n_rows}: feed batches of the same envs, "
+                "or call reset_carry() first."
+            )
+        reward, carry = self._trajectory_rewards(z, done, x_dim, carry)
+        self._carry_history, self._carry_len = carry
+        self._write(next_td, reward.reshape(tensordict.batch_size))
+        return tensordict
 
 
 def _round(value: Tensor, decimals: int) -> Tensor:

@@ -1,0 +1,244 @@
+r"""O(tau d) per-step CCSD of a sliding window, by updating kernel row sums.
+
+The estimator (:func:`torchrl_maxconddiv.ccsd`) needs, for every transition
+``j`` of the window, four row sums over the former (F) and current (C) halves:
+
+.. math::
+
+    A^F_j = \sum_{i \in F} K_{ji}, \quad A^C_j = \sum_{i \in C} K_{ji}, \quad
+    B^F_j = \sum_{i \in F} K_{ji} L_{ji}, \quad B^C_j = \sum_{i \in C} K_{ji} L_{ji},
+
+from which
+
+.. math::
+
+    \log S_f = \operatorname{lse}_{j \in F}(\log B^F_j - 2 \log A^F_j), \quad
+    \log X_{fc} = \operatorname{lse}_{j \in F}(\log B^C_j - \log A^F_j - \log A^C_j),
+
+and symmetrically over C. When the window slides by one transition, one
+transition ``o`` leaves F, the oldest of C (``m``) moves to F and the new one
+(``p``) enters C: each row sum changes by at most three terms, the kernels
+between every row and ``o``, ``m``, ``p`` (three kernel rows, O(2 tau d)). ``K L`` is
+one Gaussian kernel on ``z = (x / sigma, y / sigma_y)``, so the three rows give
+both ``K`` and ``K L``.
+
+**Stability.** Each sum is held as ``m * exp(c)`` (a streaming logsumexp): adding a
+term ``exp(l)`` raises ``c`` to ``max(c, l)``, so ``m <= 2 tau`` and nothing
+underflows, even when every cross-kernel entry is below ``exp(-1250)``.
+Removing a term subtracts ``exp(l - c) <= 1`` from ``m``; when ``m`` falls below
+``refresh_below`` (cancellation) that row's four sums are recomputed exactly
+(O(2 tau d) for the row). Rows live at most ``2 tau`` steps, so rounding errors
+cannot accumulate beyond ``~6 tau`` operations per sum, whatever the run length.
+
+All functions are pure: they take and return tensors (the state is a
+:class:`SlidingState`, a tuple of tensors with a leading env dimension ``N``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+__all__ = ["SlidingState", "end_episodes", "init_state", "step", "window_view"]
+
+_A_F, _A_C, _B_F, _B_C = range(4)
+
+
+class SlidingState(NamedTuple):
+    """Ring-buffer window and row sums of ``N`` envs.
+
+    Attributes:
+        window: ``[N, W, d]`` transitions ``concat(s_t, a_t, s_{t+1})``, ring order.
+        start: ``[N]`` slot of the oldest transition.
+        length: ``[N]`` number of transitions held (``<= W``).
+        mant: ``[N, 4, W]`` mantissas of the row sums ``A^F, A^C, B^F, B^C``.
+        scale: ``[N, 4, W]`` their log scales (sum = ``mant * exp(scale)``).
+    """
+
+    window: Tensor
+    start: Tensor
+    length: Tensor
+    mant: Tensor
+    scale: Tensor
+
+
+def init_state(
+    n_envs: int,
+    width: int,
+    dim: int,
+    *,
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | str | None = None,
+) -> SlidingState:
+    """Empty windows of ``width`` transitions of size ``dim`` for ``n_envs`` envs."""
+    floor = _floor(dtype)
+    return SlidingState(
+        window=torch.zeros(n_envs, width, dim, dtype=dtype, device=device),
+        start=torch.zeros(n_envs, dtype=torch.long, device=device),
+        length=torch.zeros(n_envs, dtype=torch.long, device=device),
+        mant=torch.zeros(n_envs, 4, width, dtype=dtype, device=device),
+        scale=torch.full((n_envs, 4, width), floor, dtype=dtype, device=device),
+    )
+
+
+def window_view(state: SlidingState) -> tuple[Tensor, Tensor]:
+    """The windows oldest-first, ``[N, W, d]``, and their lengths (left-aligned)."""
+    width = state.window.shape[1]
+    slots = (
+        state.start[:, None] + torch.arange(width, device=state.start.device)
+    ) % width
+    index = slots[..., None].expand(-1, -1, state.window.shape[-1])
+    return state.window.gather(1, index), state.length
+
+
+def _floor(dtype: torch.dtype) -> float:
+    # The same floor as log_gaussian_kernel: exp of it is 0, and it never overflows.
+    return torch.finfo(dtype).min / 64
+
+
+def _kernel_rows(
+    window: Tensor, queries: Tensor, x_dim: int, sigma: float, sigma_y: float
+) -> tuple[Tensor, Tensor]:
+    """log K and log(K L), ``[N, q, W]``, between queries ``[N, q, d]`` and slots."""
+    sq = (window[:, None, :, :] - queries[:, :, None, :]).square()
+    log_k = sq[..., :x_dim].sum(-1).mul(-0.5 / sigma**2)
+    log_kl = log_k - sq[..., x_dim:].sum(-1).mul(0.5 / sigma_y**2)
+    floor = _floor(window.dtype)
+    return log_k.clamp_min(floor), log_kl.clamp_min(floor)
+
+
+def _masked_lse(values: Tensor, mask: Tensor) -> Tensor:
+    return values.masked_fill(~mask, float("-inf")).logsumexp(-1)
+
+
+def _membership(start: Tensor, length: Tensor, width: int) -> tuple[Tensor, Tensor]:
+    """Former and current masks ``[N, W]`` over ring slots."""
+    age = (torch.arange(width, device=start.device)[None, :] - start[:, None]) % width
+    n_former = (length // 2)[:, None]
+    former = age < n_former
+    current = (age >= n_former) & (age < length[:, None])
+    return former, current
+
+
+def _exact_sums(
+    log_k: Tensor, log_kl: Tensor, former: Tensor, current: Tensor
+) -> tuple[Tensor, Tensor]:
+    """(mant, scale) ``[..., 4]`` of a row's four sums, from its kernel row."""
+    rows = torch.stack([log_k, log_k, log_kl, log_kl], -2)  # [..., 4, W]
+    members = torch.stack([former, current, former, current], -2)
+    logs = _masked_lse(rows, members)
+    empty = torch.isneginf(logs)
+    floor = _floor(logs.dtype)
+    return (
+        torch.where(empty, torch.zeros_like(logs), torch.ones_like(logs)),
+        torch.where(empty, torch.full_like(logs, floor), logs),
+    )
+
+
+def step(
+    state: SlidingState,
+    z: Tensor,
+    x_dim: int,
+    sigma: float,
+    sigma_y: float,
+    *,
+    step_mask: Tensor | None = None,
+    refresh_below: float = 1e-5,
+) -> tuple[SlidingState, Tensor]:
+    """Append ``z`` (``[N, d]``) to every window and return the new CCSD of each.
+
+    Same semantics as the exact transform path: the oldest transition is dropped
+    beyond ``W``; the reward is 0 while a window holds fewer than 2 transitions.
+    Envs outside ``step_mask`` are left untouched and get 0. Empty the windows
+    of ended episodes afterwards with :func:`end_episodes`.
+
+    Returns:
+        ``(new_state, reward)``, reward ``[N]`` in the state's dtype.
+    """
+    window, start, length, mant, scale = state
+    n_envs, width, _ = window.shape
+    dev = window.device
+    envs = torch.arange(n_envs, device=dev)
+    slots = torch.arange(width, device=dev)
+    z = z.to(window.dtype)
+    active = (
+        torch.ones(n_envs, dtype=torch.bool, device=dev)
+        if step_mask is None
+        else step_mask
+    )
+
+    # Who leaves, who moves from C to F, where the new transition goes.
+    full = active & (length == width)
+    length_1 = length - full.long()
+    start_1 = (start + full.long()) % width
+    move = active & (length_1 % 2 == 1)  # the new length is even: F grows by one
+    slot_o = start
+    slot_m = (start_1 + length_1 // 2) % width
+    slot_p = (start_1 + length_1) % width
+    queries = torch.stack([window[envs, slot_o], window[envs, slot_m], z], 1)
+    log_k, log_kl = _kernel_rows(window, queries, x_dim, sigma, sigma_y)
+    self_p = slots[None, :] == slot_p[:, None]  # [N, W]
+    log_k_p = log_k[:, 2].masked_fill(self_p, 0.0)
+    log_kl_p = log_kl[:, 2].masked_fill(self_p, 0.0)
+
+    # Per component (A^F, A^C, B^F, B^C): o leaves F (full windows), m moves
+    # from C to F, p enters C. All subtractions first, then all additions.
+    sub_log = torch.stack([log_k[:, 0], log_k[:, 1], log_kl[:, 0], log_kl[:, 1]], 1)
+    sub_on = torch.stack([full, move, full, move], 1)[:, :, None]
+    add_log = torch.stack([log_k[:, 1], log_k_p, log_kl[:, 1], log_kl_p], 1)
+    add_on = torch.stack([move, active, move, active], 1)[:, :, None]
+    zero = mant.new_zeros(())
+    mant = mant - torch.where(sub_on, torch.exp(sub_log - scale), zero)
+    new_scale = torch.where(add_on, torch.maximum(scale, add_log), scale)
+    mant = mant * torch.exp(scale - new_scale) + torch.where(
+        add_on, torch.exp(add_log - new_scale), zero
+    )
+    scale = new_scale
+
+    # Row p: its four sums exactly, from its kernel row.
+    length_2 = length_1 + active.long()
+    former, current = _membership(start_1, length_2, width)
+    m_p, s_p = _exact_sums(log_k_p, log_kl_p, former, current)  # [N, 4]
+    at_p = (self_p & active[:, None])[:, None, :]
+    m_new = torch.where(at_p, m_p[:, :, None], mant)
+    s_new = torch.where(at_p, s_p[:, :, None], scale)
+    window = window.clone()
+    window[envs[active], slot_p[active]] = z[active]
+
+    # 4. Refresh rows whose sums lost precision to cancellation.
+    valid = former | current
+    floor = _floor(window.dtype)
+    m_new = torch.where(valid[:, None, :], m_new, torch.zeros_like(m_new))
+    s_new = torch.where(valid[:, None, :], s_new, torch.full_like(s_new, floor))
+    has_f, has_c = former.any(-1), current.any(-1)  # [N]: non-empty halves
+    need = torch.stack([has_f, has_c, has_f, has_c], 1)[:, :, None] & valid[:, None, :]
+    stale = ((m_new < refresh_below) & need).any(1)  # [N, W]
+    if stale.any():
+        env_idx, row_idx = stale.nonzero(as_tuple=True)
+        rk, rkl = _kernel_rows(
+            window[env_idx], window[env_idx, row_idx][:, None, :], x_dim, sigma, sigma_y
+        )
+        m_r, s_r = _exact_sums(rk[:, 0], rkl[:, 0], former[env_idx], current[env_idx])
+        m_new[env_idx, :, row_idx] = m_r
+        s_new[env_idx, :, row_idx] = s_r
+
+    # 5. The divergence of each window.
+    log_sum = torch.log(m_new.clamp_min(torch.finfo(m_new.dtype).tiny)) + s_new
+    a_f, a_c, b_f, b_c = log_sum.unbind(1)
+    terms = torch.stack(
+        [b_f - a_f - a_f, b_c - a_f - a_c, b_c - a_c - a_c, b_f - a_c - a_f], 1
+    )
+    members = torch.stack([former, former, current, current], 1)
+    log_s_f, log_x_fc, log_s_c, log_x_cf = _masked_lse(terms, members).unbind(1)
+    reward = (log_s_f - log_x_fc) + (log_s_c - log_x_cf)
+    reward = torch.where(active & (length_2 >= 2), reward, torch.zeros_like(reward))
+    return SlidingState(window, start_1, length_2, m_new, s_new), reward
+
+
+def end_episodes(state: SlidingState, done: Tensor) -> SlidingState:
+    """Empties the windows of the envs flagged in ``done`` (``[N]`` bool)."""
+    return state._replace(
+        length=torch.where(done, torch.zeros_like(state.length), state.length)
+    )
