@@ -173,9 +173,10 @@ def step(
     full = active & (length == width)
     length_1 = length - full.long()
     start_1 = (start + full.long()) % width
-    move = active & (length_1 % 2 == 1)  # the new length is even: F grows by one
+    n_former = length // 2 - full.long()  # former count once o has left
+    move = active & ((length_1 + 1) // 2 > n_former)  # F grows by one
     slot_o = start
-    slot_m = (start_1 + length_1 // 2) % width
+    slot_m = (start_1 + n_former) % width  # oldest of the current half
     slot_p = (start_1 + length_1) % width
     queries = torch.stack([window[envs, slot_o], window[envs, slot_m], z], 1)
     log_k, log_kl = _kernel_rows(window, queries, x_dim, sigma, sigma_y)
