@@ -128,7 +128,7 @@ class TestIncremental:
         for width in (50, 400):
             state = inc.init_state(3, width, 40)
             per_env = sum(t.numel() for t in state) / 3
-            assert per_env == width * 40 + 8 * width + 2
+            assert per_env == width * 40 + 10 * width + 40 + 2
 
     @pytest.mark.slow
     def test_100k_env_steps_with_resets(self):

@@ -20,7 +20,10 @@ transition ``o`` leaves F, the oldest of C (``m``) moves to F and the new one
 (``p``) enters C: each row sum changes by at most three terms, the kernels
 between every row and ``o``, ``m``, ``p`` (three kernel rows, O(2 tau d)). ``K L`` is
 one Gaussian kernel on ``z = (x / sigma, y / sigma_y)``, so the three rows give
-both ``K`` and ``K L``.
+both ``K`` and ``K L``. The rows are one batched matrix product with cached
+squared norms, on windows centred on their episode's first transition (float64:
+the expansion ``|u|^2 + |v|^2 - 2 u.v`` then loses about ``1e-16 R^2 / sigma^2``
+in a log-kernel, for points within ``R`` of that anchor).
 
 **Stability.** Each sum is held as ``m * exp(c)`` (a streaming logsumexp): adding a
 term ``exp(l)`` raises ``c`` to ``max(c, l)``, so ``m <= 2 tau`` and nothing
@@ -47,10 +50,13 @@ _A_F, _A_C, _B_F, _B_C = range(4)
 
 
 class SlidingState(NamedTuple):
-    """Ring-buffer window and row sums of ``N`` envs.
+    """Ring-buffer windows and row sums of ``N`` envs.
 
     Attributes:
-        window: ``[N, W, d]`` transitions ``concat(s_t, a_t, s_{t+1})``, ring order.
+        window: ``[N, W, d]`` transitions ``concat(s_t, a_t, s_{t+1})`` minus
+            ``anchor``, in ring order.
+        anchor: ``[N, d]`` the first transition of each env's current episode.
+        sqnorm: ``[N, 2, W]`` squared norms of each slot's x part and y part.
         start: ``[N]`` slot of the oldest transition.
         length: ``[N]`` number of transitions held (``<= W``).
         mant: ``[N, 4, W]`` mantissas of the row sums ``A^F, A^C, B^F, B^C``.
@@ -58,6 +64,8 @@ class SlidingState(NamedTuple):
     """
 
     window: Tensor
+    anchor: Tensor
+    sqnorm: Tensor
     start: Tensor
     length: Tensor
     mant: Tensor
@@ -73,13 +81,14 @@ def init_state(
     device: torch.device | str | None = None,
 ) -> SlidingState:
     """Empty windows of ``width`` transitions of size ``dim`` for ``n_envs`` envs."""
-    floor = _floor(dtype)
     return SlidingState(
         window=torch.zeros(n_envs, width, dim, dtype=dtype, device=device),
+        anchor=torch.zeros(n_envs, dim, dtype=dtype, device=device),
+        sqnorm=torch.zeros(n_envs, 2, width, dtype=dtype, device=device),
         start=torch.zeros(n_envs, dtype=torch.long, device=device),
         length=torch.zeros(n_envs, dtype=torch.long, device=device),
         mant=torch.zeros(n_envs, 4, width, dtype=dtype, device=device),
-        scale=torch.full((n_envs, 4, width), floor, dtype=dtype, device=device),
+        scale=torch.full((n_envs, 4, width), _floor(dtype), dtype=dtype, device=device),
     )
 
 
@@ -90,7 +99,14 @@ def window_view(state: SlidingState) -> tuple[Tensor, Tensor]:
         state.start[:, None] + torch.arange(width, device=state.start.device)
     ) % width
     index = slots[..., None].expand(-1, -1, state.window.shape[-1])
-    return state.window.gather(1, index), state.length
+    return state.window.gather(1, index) + state.anchor[:, None], state.length
+
+
+def end_episodes(state: SlidingState, done: Tensor) -> SlidingState:
+    """Empties the windows of the envs flagged in ``done`` (``[N]`` bool)."""
+    return state._replace(
+        length=torch.where(done, torch.zeros_like(state.length), state.length)
+    )
 
 
 def _floor(dtype: torch.dtype) -> float:
@@ -98,13 +114,34 @@ def _floor(dtype: torch.dtype) -> float:
     return torch.finfo(dtype).min / 64
 
 
-def _kernel_rows(
-    window: Tensor, queries: Tensor, x_dim: int, sigma: float, sigma_y: float
+def _part_norms(v: Tensor, x_dim: int) -> Tensor:
+    """Squared norms of the x and y parts: ``[..., d] -> [..., 2]``."""
+    sq = v.square()
+    return torch.stack([sq[..., :x_dim].sum(-1), sq[..., x_dim:].sum(-1)], -1)
+
+
+def _log_kernels(
+    window: Tensor,
+    sqnorm: Tensor,
+    queries: Tensor,
+    query_norms: Tensor,
+    x_dim: int,
+    sigma: float,
+    sigma_y: float,
 ) -> tuple[Tensor, Tensor]:
-    """log K and log(K L), ``[N, q, W]``, between queries ``[N, q, d]`` and slots."""
-    sq = (window[:, None, :, :] - queries[:, :, None, :]).square()
-    log_k = sq[..., :x_dim].sum(-1).mul(-0.5 / sigma**2)
-    log_kl = log_k - sq[..., x_dim:].sum(-1).mul(0.5 / sigma_y**2)
+    """log K and log(K L), ``[N, q, W]``, between ``q`` queries and every slot.
+
+    ``queries`` ``[N, q, d]`` are centred like the window; ``query_norms`` is
+    ``[N, q, 2]``.
+    """
+    n_q = queries.shape[1]
+    is_x = torch.arange(queries.shape[-1], device=queries.device) < x_dim
+    split = torch.cat([queries * is_x, queries * ~is_x], 1)  # [N, 2q, d]
+    dots = torch.bmm(split, window.mT)  # [N, 2q, W]: x parts, then y parts
+    norms = query_norms.transpose(1, 2).reshape(-1, 2 * n_q, 1)
+    sq = (norms + sqnorm.repeat_interleave(n_q, 1) - 2 * dots).clamp_min(0.0)
+    log_k = sq[:, :n_q].mul(-0.5 / sigma**2)
+    log_kl = log_k - sq[:, n_q:].mul(0.5 / sigma_y**2)
     floor = _floor(window.dtype)
     return log_k.clamp_min(floor), log_kl.clamp_min(floor)
 
@@ -130,10 +167,9 @@ def _exact_sums(
     members = torch.stack([former, current, former, current], -2)
     logs = _masked_lse(rows, members)
     empty = torch.isneginf(logs)
-    floor = _floor(logs.dtype)
     return (
-        torch.where(empty, torch.zeros_like(logs), torch.ones_like(logs)),
-        torch.where(empty, torch.full_like(logs, floor), logs),
+        (~empty).to(logs.dtype),
+        torch.where(empty, torch.full_like(logs, _floor(logs.dtype)), logs),
     )
 
 
@@ -146,6 +182,7 @@ def step(
     *,
     step_mask: Tensor | None = None,
     refresh_below: float = 1e-5,
+    inplace: bool = False,
 ) -> tuple[SlidingState, Tensor]:
     """Append ``z`` (``[N, d]``) to every window and return the new CCSD of each.
 
@@ -154,33 +191,45 @@ def step(
     Envs outside ``step_mask`` are left untouched and get 0. Empty the windows
     of ended episodes afterwards with :func:`end_episodes`.
 
+    Args:
+        inplace: write the new transition into ``state.window`` and
+            ``state.sqnorm`` in place (saves a copy per step) instead of into
+            new tensors.
+
     Returns:
         ``(new_state, reward)``, reward ``[N]`` in the state's dtype.
     """
-    window, start, length, mant, scale = state
-    n_envs, width, _ = window.shape
-    dev = window.device
-    envs = torch.arange(n_envs, device=dev)
-    slots = torch.arange(width, device=dev)
+    window, anchor, sqnorm, start, length, mant, scale = state
+    n_envs, width, dim = window.shape
     z = z.to(window.dtype)
-    active = (
-        torch.ones(n_envs, dtype=torch.bool, device=dev)
-        if step_mask is None
-        else step_mask
-    )
+    if step_mask is None:
+        active = torch.ones(n_envs, dtype=torch.bool, device=window.device)
+    else:
+        active = step_mask
 
-    # Who leaves, who moves from C to F, where the new transition goes.
+    # Who leaves (o), who moves from C to F (m), where the new one goes (p).
     full = active & (length == width)
     length_1 = length - full.long()
     start_1 = (start + full.long()) % width
     n_former = length // 2 - full.long()  # former count once o has left
     move = active & ((length_1 + 1) // 2 > n_former)  # F grows by one
-    slot_o = start
     slot_m = (start_1 + n_former) % width  # oldest of the current half
     slot_p = (start_1 + length_1) % width
-    queries = torch.stack([window[envs, slot_o], window[envs, slot_m], z], 1)
-    log_k, log_kl = _kernel_rows(window, queries, x_dim, sigma, sigma_y)
-    self_p = slots[None, :] == slot_p[:, None]  # [N, W]
+    anchor = torch.where((active & (length_1 == 0))[:, None], z, anchor)
+    z_c = z - anchor
+    z_norms = _part_norms(z_c, x_dim)  # [N, 2]
+
+    old = torch.stack([start, slot_m], 1)  # [N, 2]
+    queries = torch.cat(
+        [window.gather(1, old[..., None].expand(-1, -1, dim)), z_c[:, None]], 1
+    )
+    query_norms = torch.cat(
+        [sqnorm.gather(2, old[:, None].expand(-1, 2, -1)).mT, z_norms[:, None]], 1
+    )
+    log_k, log_kl = _log_kernels(
+        window, sqnorm, queries, query_norms, x_dim, sigma, sigma_y
+    )
+    self_p = torch.arange(width, device=window.device) == slot_p[:, None]  # [N, W]
     log_k_p = log_k[:, 2].masked_fill(self_p, 0.0)
     log_kl_p = log_kl[:, 2].masked_fill(self_p, 0.0)
 
@@ -198,35 +247,58 @@ def step(
     )
     scale = new_scale
 
-    # Row p: its four sums exactly, from its kernel row.
+    # Row p: its four sums exactly, from its kernel row; its slot gets z.
     length_2 = length_1 + active.long()
     former, current = _membership(start_1, length_2, width)
+    valid = former | current
     m_p, s_p = _exact_sums(log_k_p, log_kl_p, former, current)  # [N, 4]
     at_p = (self_p & active[:, None])[:, None, :]
-    m_new = torch.where(at_p, m_p[:, :, None], mant)
-    s_new = torch.where(at_p, s_p[:, :, None], scale)
-    window = window.clone()
-    window[envs[active], slot_p[active]] = z[active]
+    mant = torch.where(at_p, m_p[:, :, None], mant)
+    scale = torch.where(at_p, s_p[:, :, None], scale)
+    if not inplace:
+        window, sqnorm = window.clone(), sqnorm.clone()
+    row_p = slot_p[:, None, None]
+    kept = window.gather(1, row_p.expand(-1, 1, dim))[:, 0]
+    window.scatter_(
+        1, row_p.expand(-1, 1, dim), torch.where(active[:, None], z_c, kept)[:, None]
+    )
+    kept = sqnorm.gather(2, row_p.expand(-1, 2, 1))[..., 0]
+    sqnorm.scatter_(
+        2,
+        row_p.expand(-1, 2, 1),
+        torch.where(active[:, None], z_norms, kept)[..., None],
+    )
 
-    # 4. Refresh rows whose sums lost precision to cancellation.
-    valid = former | current
-    floor = _floor(window.dtype)
-    m_new = torch.where(valid[:, None, :], m_new, torch.zeros_like(m_new))
-    s_new = torch.where(valid[:, None, :], s_new, torch.full_like(s_new, floor))
+    # Rows whose sums lost precision to cancellation are recomputed exactly;
+    # rows outside the window are cleared.
+    mant = torch.where(valid[:, None, :], mant, zero)
+    scale = torch.where(valid[:, None, :], scale, _floor(scale.dtype))
     has_f, has_c = former.any(-1), current.any(-1)  # [N]: non-empty halves
-    need = torch.stack([has_f, has_c, has_f, has_c], 1)[:, :, None] & valid[:, None, :]
-    stale = ((m_new < refresh_below) & need).any(1)  # [N, W]
+    need = torch.stack([has_f, has_c, has_f, has_c], 1)[:, :, None] & valid[:, None]
+    stale = ((mant < refresh_below) & need).any(1)  # [N, W]
     if stale.any():
         env_idx, row_idx = stale.nonzero(as_tuple=True)
-        rk, rkl = _kernel_rows(
-            window[env_idx], window[env_idx, row_idx][:, None, :], x_dim, sigma, sigma_y
+        rk, rkl = _log_kernels(
+            window[env_idx],
+            sqnorm[env_idx],
+            window[env_idx, row_idx][:, None],
+            sqnorm[env_idx, :, row_idx][:, None],
+            x_dim,
+            sigma,
+            sigma_y,
         )
-        m_r, s_r = _exact_sums(rk[:, 0], rkl[:, 0], former[env_idx], current[env_idx])
-        m_new[env_idx, :, row_idx] = m_r
-        s_new[env_idx, :, row_idx] = s_r
+        self_r = torch.arange(width, device=window.device) == row_idx[:, None]
+        m_r, s_r = _exact_sums(
+            rk[:, 0].masked_fill(self_r, 0.0),
+            rkl[:, 0].masked_fill(self_r, 0.0),
+            former[env_idx],
+            current[env_idx],
+        )
+        mant[env_idx, :, row_idx] = m_r
+        scale[env_idx, :, row_idx] = s_r
 
-    # 5. The divergence of each window.
-    log_sum = torch.log(m_new.clamp_min(torch.finfo(m_new.dtype).tiny)) + s_new
+    # The divergence of each window.
+    log_sum = torch.log(mant.clamp_min(torch.finfo(mant.dtype).tiny)) + scale
     a_f, a_c, b_f, b_c = log_sum.unbind(1)
     terms = torch.stack(
         [b_f - a_f - a_f, b_c - a_f - a_c, b_c - a_c - a_c, b_f - a_c - a_f], 1
@@ -235,11 +307,5 @@ def step(
     log_s_f, log_x_fc, log_s_c, log_x_cf = _masked_lse(terms, members).unbind(1)
     reward = (log_s_f - log_x_fc) + (log_s_c - log_x_cf)
     reward = torch.where(active & (length_2 >= 2), reward, torch.zeros_like(reward))
-    return SlidingState(window, start_1, length_2, m_new, s_new), reward
-
-
-def end_episodes(state: SlidingState, done: Tensor) -> SlidingState:
-    """Empties the windows of the envs flagged in ``done`` (``[N]`` bool)."""
-    return state._replace(
-        length=torch.where(done, torch.zeros_like(state.length), state.length)
-    )
+    new_state = SlidingState(window, anchor, sqnorm, start_1, length_2, mant, scale)
+    return new_state, reward

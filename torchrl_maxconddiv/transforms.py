@@ -303,6 +303,8 @@ class MaxCondDivTransform(Transform):
     _STATE = tuple(
         {
             "window": "_window",
+            "anchor": "_window_anchor",
+            "sqnorm": "_window_sqnorm",
             "start": "_window_start",
             "length": "_window_len",
             "mant": "_row_mant",

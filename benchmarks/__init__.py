@@ -1,0 +1,1 @@
+"""Benchmarks: commands that write results under results/benchmarks (not tests)."""

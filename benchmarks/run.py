@@ -1,0 +1,310 @@
+"""Benchmarks of the MaxCondDiv reward: one command, one table.
+
+    python -m benchmarks.run [--out results/benchmarks] [--quick] [--device cpu]
+
+Writes ``<out>/benchmarks.md`` (machine description and every table) and one CSV
+per table. All figures of a table are measured side by side in one process, and
+speed is reported as ratios against the naive paper estimator measured there.
+
+Per env-step cost (ms), for B envs stepping together, full windows of 2 tau:
+
+- ``naive``: a faithful re-implementation of the paper's estimator (Appendix E:
+  float64, eight Gram matrices by expansion, one env at a time);
+- ``exact``: :func:`torchrl_maxconddiv.ccsd` on all B windows in one call;
+- ``transform``: :class:`MaxCondDivTransform` (incremental path) stepping on
+  TensorDicts, what an env pays per step;
+- ``rnd``: TorchRL's ``RNDTransform`` stepping on the same TensorDicts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.envs.transforms import RNDTransform
+
+from benchmarks.paper_naive import paper_step
+from torchrl_maxconddiv import MaxCondDivPostProc, MaxCondDivTransform, ccsd
+from torchrl_maxconddiv import incremental as inc
+
+# (state dim, action dim) of the paper's environments (Table 1)
+ENV_DIMS = {
+    "MountainCar": (2, 1),
+    "Hopper": (11, 3),
+    "HalfCheetah": (17, 6),
+    "Ant": (29, 8),
+}
+BATCHES = (1, 16, 64)
+WIDTHS = (50, 100, 400)
+
+
+def machine() -> dict:
+    cpu = platform.processor() or "unknown"
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name:"):
+                cpu = line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
+    }
+
+
+def timeit(fn, min_time: float, min_reps: int = 3) -> float:
+    """Seconds per call (best of the batches of calls that fill ``min_time``)."""
+    fn()
+    reps, start = 0, time.perf_counter()
+    while reps < min_reps or time.perf_counter() - start < min_time:
+        fn()
+        reps += 1
+    return (time.perf_counter() - start) / reps
+
+
+def random_walk(n_envs: int, steps: int, ds: int, da: int, seed: int = 0):
+    """Transitions (s, a, s') of a unit-noise random walk: [steps, B, 2 ds + da]."""
+    gen = torch.Generator().manual_seed(seed)
+    noise = torch.randn(steps + 1, n_envs, ds, generator=gen) * 0.3
+    s = noise.cumsum(0)
+    a = torch.rand(steps, n_envs, da, generator=gen) * 2 - 1
+    return torch.cat([s[:-1], a, s[1:]], -1)
+
+
+def step_tds(z: torch.Tensor, ds: int, da: int, device: str):
+    """(root, next) TensorDicts of one batched step from transitions [B, d]."""
+    b = z.shape[0]
+    root = TensorDict(
+        observation=z[:, :ds], action=z[:, ds : ds + da], batch_size=[b], device=device
+    )
+    nxt = TensorDict(
+        observation=z[:, ds + da :],
+        done=torch.zeros(b, 1, dtype=torch.bool),
+        reward=torch.zeros(b, 1),
+        batch_size=[b],
+        device=device,
+    )
+    return root, nxt
+
+
+def bench_step_costs(quick: bool, device: str) -> list[dict]:
+    rows = []
+    min_time = 0.05 if quick else 0.3
+    batches = (1, 16) if quick else BATCHES
+    for env, (ds, da) in ENV_DIMS.items():
+        for width in WIDTHS:
+            for b in batches:
+                z = random_walk(b, width + 64, ds, da).to(device)
+                x_dim = ds + da
+                w = z[-width:].transpose(0, 1)  # [B, W, d], the last full window
+                half = width // 2
+
+                wx = w[..., :x_dim].double().cpu().numpy()
+                wy = w[..., x_dim:].double().cpu().numpy()
+                t_naive = timeit(
+                    lambda wx=wx, wy=wy: paper_step(wx, wy, 1.0), min_time, 1
+                )
+
+                def exact(w=w, x_dim=x_dim, half=half):
+                    return ccsd(
+                        w[:, :half, :x_dim],
+                        w[:, :half, x_dim:],
+                        w[:, half:, :x_dim],
+                        w[:, half:, x_dim:],
+                    )
+
+                t_exact = timeit(exact, min_time)
+
+                transform = MaxCondDivTransform(tau=half, sigma=1.0).to(device)
+                tds = [step_tds(z[t], ds, da, device) for t in range(z.shape[0])]
+                for root, nxt in tds[:width]:
+                    transform._step(root, nxt.clone())
+                cursor = iter(tds[width:] * 10_000)
+
+                def transform_step(transform=transform, cursor=cursor):
+                    root, nxt = next(cursor)
+                    transform._step(root, nxt.clone())
+
+                t_transform = timeit(transform_step, min_time)
+
+                rnd = RNDTransform(
+                    nn.Sequential(nn.Linear(ds, 64), nn.ReLU(), nn.Linear(64, 64)),
+                    nn.Sequential(nn.Linear(ds, 64), nn.ReLU(), nn.Linear(64, 64)),
+                ).to(device)
+                root, nxt = tds[-1]
+
+                def rnd_step(rnd=rnd, root=root, nxt=nxt):
+                    rnd._step(root, nxt.clone())
+
+                t_rnd = timeit(rnd_step, min_time)
+
+                state_bytes = sum(
+                    t.numel() * t.element_size()
+                    for t in inc.init_state(1, width, 2 * ds + da)
+                )
+                rows.append(
+                    {
+                        "env": env,
+                        "d": f"{x_dim}+{ds}",
+                        "2tau": width,
+                        "B": b,
+                        "naive_ms": 1e3 * t_naive / b,
+                        "exact_ms": 1e3 * t_exact / b,
+                        "transform_ms": 1e3 * t_transform / b,
+                        "rnd_ms": 1e3 * t_rnd / b,
+                        "naive/transform": t_naive / t_transform,
+                        "naive/exact": t_naive / t_exact,
+                        "state_bytes_per_env": state_bytes,
+                        "gram_bytes_per_env": 8 * width * width,
+                    }
+                )
+                print(_fmt_row(rows[-1]), flush=True)
+    return rows
+
+
+def _fmt_row(row: dict) -> str:
+    return " ".join(
+        f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()
+    )
+
+
+def _make_halfcheetah():
+    from torchrl.envs import GymEnv
+
+    return GymEnv("HalfCheetah-v5", exclude_current_positions_from_observation=False)
+
+
+def bench_collector(quick: bool) -> list[dict]:
+    """frames/s of a Collector on 8 HalfCheetah envs (SerialEnv), random actions."""
+    from torchrl.collectors import Collector
+    from torchrl.envs import SerialEnv, TransformedEnv
+
+    n_envs, fpb = 8, 800
+    total = fpb * (3 if quick else 12)
+    ds = 18
+
+    def make(kind: str):
+        env = SerialEnv(n_envs, _make_halfcheetah)
+        postproc = None
+        if kind == "maxconddiv (env transform)":
+            env = TransformedEnv(env, MaxCondDivTransform(tau=200, sigma=1.0))
+        elif kind == "maxconddiv (collector postproc)":
+            postproc = MaxCondDivPostProc(tau=200, sigma=1.0)
+        elif kind == "rnd (env transform)":
+            env = TransformedEnv(
+                env,
+                RNDTransform(
+                    nn.Sequential(nn.Linear(ds, 64), nn.ReLU(), nn.Linear(64, 64)),
+                    nn.Sequential(nn.Linear(ds, 64), nn.ReLU(), nn.Linear(64, 64)),
+                ),
+            )
+        env.set_seed(0)
+        return Collector(
+            env, None, frames_per_batch=fpb, total_frames=total, postproc=postproc
+        )
+
+    kinds = [
+        "none",
+        "maxconddiv (env transform)",
+        "maxconddiv (collector postproc)",
+        "rnd (env transform)",
+    ]
+    best = dict.fromkeys(kinds, 0.0)
+    for _ in range(1 if quick else 2):  # alternate, keep the best of each
+        for kind in kinds:
+            collector = make(kind)
+            it = iter(collector)
+            next(it)  # warm-up batch (fills the 2 tau = 400 windows halfway)
+            start, frames = time.perf_counter(), 0
+            for batch in it:
+                frames += batch.numel()
+            best[kind] = max(best[kind], frames / (time.perf_counter() - start))
+            collector.shutdown()
+    base = best["none"]
+    rows = [
+        {"setting": k, "frames_per_s": v, "overhead_vs_none": 1 - v / base}
+        for k, v in best.items()
+    ]
+    for row in rows:
+        print(_fmt_row(row), flush=True)
+    return rows
+
+
+def write_csv(rows: list[dict], path: Path) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def md_table(rows: list[dict]) -> str:
+    keys = list(rows[0])
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    for row in rows:
+        cells = [
+            (f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}")
+            if isinstance(v, float)
+            else str(v)
+            for v in row.values()
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="results/benchmarks")
+    parser.add_argument("--quick", action="store_true", help="a short smoke run")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--skip-collector", action="store_true")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    info = machine()
+    print(info, flush=True)
+    steps = bench_step_costs(args.quick, args.device)
+    write_csv(steps, out / f"step_cost_{args.device}.csv")
+    sections = [
+        "# Benchmarks",
+        "",
+        "Command: `python -m benchmarks.run"
+        + (" --quick" if args.quick else "")
+        + (f" --device {args.device}" if args.device != "cpu" else "")
+        + "`",
+        "",
+        "Machine: " + ", ".join(f"{k}={v}" for k, v in info.items()),
+        "",
+        f"## Per env-step cost ({args.device}, ms per env and step; full windows)",
+        "",
+        md_table(steps),
+    ]
+    if not args.skip_collector:
+        coll = bench_collector(args.quick)
+        write_csv(coll, out / "collector.csv")
+        sections += [
+            "",
+            "## Collector: 8 HalfCheetah-v5 envs (SerialEnv), random actions, "
+            "2 tau = 400",
+            "",
+            md_table(coll),
+        ]
+    (out / f"benchmarks_{args.device}.md").write_text("\n".join(sections) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
