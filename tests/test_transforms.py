@@ -394,6 +394,26 @@ class TestMaxCondDivTransform:
             data["next", "extrinsic_reward"] + 0.5 * data["next", "intrinsic_reward"],
         )
 
+    def test_exact_method_equals_incremental(self):
+        rewards = {}
+        for method in ("exact", "incremental"):
+            env = TransformedEnv(
+                DriftEnv(max_steps=9), MaxCondDivTransform(TAU, SIGMA, method=method)
+            )
+            env.set_seed(0)
+            torch.manual_seed(0)
+            rewards[method] = env.rollout(30, break_when_any_done=False)[
+                "next", "intrinsic_reward"
+            ]
+        torch.testing.assert_close(rewards["exact"], rewards["incremental"])
+
+    @pytest.mark.slow
+    def test_compiled_step_matches_reference(self):
+        env = TransformedEnv(
+            DriftEnv(max_steps=9), MaxCondDivTransform(TAU, SIGMA, compile=True)
+        )
+        assert_matches_reference(env.rollout(25, break_when_any_done=False))
+
     def test_joint_divergence(self):
         env = TransformedEnv(
             DriftEnv(max_steps=9), MaxCondDivTransform(TAU, SIGMA, divergence="joint")
@@ -427,6 +447,8 @@ class TestMaxCondDivTransform:
             ({"tau": 3, "sigma_y": 0.0}, "sigma_y"),
             ({"tau": 3, "divergence": "kl"}, "divergence"),
             ({"tau": 3, "beta": 1.0, "replace_reward": True}, "beta"),
+            ({"tau": 3, "method": "fast"}, "method"),
+            ({"tau": 3, "divergence": "joint", "method": "incremental"}, "exact"),
         ],
     )
     def test_bad_config(self, kwargs, match):

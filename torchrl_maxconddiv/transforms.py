@@ -26,6 +26,12 @@ __all__ = ["MaxCondDivPostProc", "MaxCondDivTransform", "RoundTransform"]
 _DIVERGENCES = {"conditional": ccsd, "joint": joint_csd}
 
 
+@functools.cache
+def _compiled_step():
+    """The incremental step through torch.compile, built once per process."""
+    return torch.compile(inc.step, dynamic=False)
+
+
 class MaxCondDivTransform(Transform):
     r"""Writes the MaxCondDiv intrinsic reward (conditional CS divergence) at each step.
 
@@ -78,6 +84,15 @@ class MaxCondDivTransform(Transform):
         reset_key: the reset key, inferred from the parent env when ``None``.
         divergence: ``"conditional"`` (MaxCondDiv, default) or ``"joint"``
             (the MaxJDiv ablation, :func:`~torchrl_maxconddiv.joint_csd`).
+        method: ``"incremental"`` (default for the conditional divergence):
+            O(tau d) per env and step by updating row sums
+            (:mod:`torchrl_maxconddiv.incremental`), equal to the exact estimator
+            to ~1e-9 relative; ``"exact"``: recompute the estimator on every
+            window, O(tau^2 d) (the only choice for ``divergence="joint"``).
+        compile: run the incremental step through :func:`torch.compile`
+            (fuses its ~80 small kernels; about 4x faster per step on one env,
+            after a compilation of ~30 s per process and shape). Default
+            ``False``.
 
     A non-finite value in an observation or an action raises a
     :class:`ValueError` naming the key, before any state is changed.
@@ -114,6 +129,7 @@ class MaxCondDivTransform(Transform):
         reset_key: NestedKey | None = None,
         divergence: Literal["conditional", "joint"] = "conditional",
         method: Literal["incremental", "exact"] | None = None,
+        compile: bool = False,
     ) -> None:
         if isinstance(tau, bool) or not isinstance(tau, int) or tau < 1:
             raise ValueError(f"tau must be an integer >= 1, got {tau!r}.")
@@ -172,6 +188,7 @@ class MaxCondDivTransform(Transform):
                 "use method='exact' with divergence='joint'."
             )
         self.method = method
+        self.compile = bool(compile)
         # Lazily shaped at the first step (see _state): the ring-buffer window
         # [*batch, 2 tau, d], its length and start [*batch], and the row sums
         # [*batch, 4, 2 tau] of the incremental estimator.
@@ -371,7 +388,8 @@ class MaxCondDivTransform(Transform):
         """One step for ``N`` envs: push, divergence, empty on done. Pure."""
         n = state.length.numel()
         mask = None if step_mask is None else step_mask.reshape(n, -1).any(-1)
-        state, reward = inc.step(
+        step = _compiled_step() if self.compile else inc.step
+        state, reward = step(
             state, z.reshape(n, -1), x_dim, self.sigma, self.sigma_y, step_mask=mask
         )
         if self.method == "exact":
