@@ -1,0 +1,27 @@
+"""The paper's environments: gymnasium ids (registered on import) and ``make_env``.
+
+Importing this package registers ``MaxCondDiv/Maze-v0``, ``MaxCondDiv/OpenGrid-v0``,
+``MaxCondDiv/MountainCarLong-v0``, ``MaxCondDiv/Hopper-v0``,
+``MaxCondDiv/HalfCheetah-v0`` and ``MaxCondDiv/Ant-v0`` with gymnasium (again
+and again without error), so ``GymEnv("MaxCondDiv/Maze-v0")`` works.
+See ``docs/envs.md``.
+"""
+
+from torchrl_maxconddiv.envs.factory import ENV_NAMES, PAPER_CCSD, make_env, paper_ccsd
+from torchrl_maxconddiv.envs.maze import GOAL, MAZE_WALLS, START, MazeEnv
+from torchrl_maxconddiv.envs.registration import ENV_IDS, register_envs
+
+register_envs()
+
+__all__ = [
+    "ENV_IDS",
+    "ENV_NAMES",
+    "GOAL",
+    "MAZE_WALLS",
+    "PAPER_CCSD",
+    "START",
+    "MazeEnv",
+    "make_env",
+    "paper_ccsd",
+    "register_envs",
+]
