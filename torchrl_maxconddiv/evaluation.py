@@ -1,0 +1,397 @@
+r"""Exploration metrics: visited cells, their entropy, and per-env task signals.
+
+The metrics are plain NumPy functions of arrays of states. They follow the
+discretisation of Hazan et al.'s MaxEnt code (the paper's MaxEnt baseline):
+every chosen state dimension ``d`` is cut into ``bins[d]`` equal cells over
+``[lows[d], highs[d]]`` with the inner edges
+``np.linspace(lo, hi, n + 1)[1:-1]`` and :func:`numpy.digitize`, so a value
+below ``lo`` falls in the first cell and one above ``hi`` in the last; a
+*cell* is the tuple of per-dimension bin indices. :data:`EVAL_GRIDS` holds the
+default grid of each env, ``docs/evaluation.md`` every default.
+
+Two small functions connect the metrics to TorchRL, and are kept apart from
+them: :func:`episodes_from_rollout` cuts a rollout (a TensorDict) into
+episodes, and :func:`rollout_episodes` runs a policy (or random actions) for a
+number of steps, ignoring ``done``, and returns those episodes.
+
+Examples:
+    >>> import numpy as np
+    >>> grid = Grid(dims=(0,), lows=(0.0,), highs=(4.0,), bins=(4,))
+    >>> states = np.array([[0.5], [0.7], [0.2], [3.5]])  # counts 3 and 1
+    >>> metrics = exploration_metrics(states, grid)
+    >>> metrics["visited_cells"], metrics["visited_pct"], metrics["n_cells"]
+    (2, 50.0, 4)
+    >>> round(metrics["entropy"], 4)  # -(0.75 ln 0.75 + 0.25 ln 0.25)
+    0.5623
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from torchrl_maxconddiv.envs.maze import GOAL, MAZE_SIZE, MAZE_WALLS
+
+__all__ = [
+    "EVAL_GRIDS",
+    "Grid",
+    "cell_entropy",
+    "cell_indices",
+    "cumulative_visited",
+    "episodes_from_rollout",
+    "evaluate_episodes",
+    "exploration_metrics",
+    "maze_coverage",
+    "mountaincar_flag_rate",
+    "rollout_episodes",
+    "visited_cells",
+    "visited_pct",
+    "x_displacement",
+    "xy_distance",
+]
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A regular grid over some dimensions of the state.
+
+    Args:
+        dims: indices of the state dimensions that are discretised.
+        lows: lower bound of each dimension's range.
+        highs: upper bound of each dimension's range.
+        bins: number of cells along each dimension (values outside
+            ``[low, high]`` fall in the first or last cell).
+    """
+
+    dims: tuple[int, ...]
+    lows: tuple[float, ...]
+    highs: tuple[float, ...]
+    bins: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        for field in ("dims", "lows", "highs", "bins"):
+            object.__setattr__(self, field, tuple(getattr(self, field)))
+        n = len(self.dims)
+        if n == 0 or not len(self.lows) == len(self.highs) == len(self.bins) == n:
+            raise ValueError(
+                "dims, lows, highs and bins must be non-empty and of one length, got "
+                f"{len(self.dims)}, {len(self.lows)}, {len(self.highs)}, "
+                f"{len(self.bins)}."
+            )
+        if len(set(self.dims)) != n or min(self.dims) < 0:
+            raise ValueError(f"dims must be distinct and >= 0, got {self.dims}.")
+        for lo, hi, b in zip(self.lows, self.highs, self.bins, strict=True):
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ValueError(f"need finite lows < highs, got {lo} and {hi}.")
+            if int(b) != b or b < 1:
+                raise ValueError(f"bins must be integers >= 1, got {self.bins}.")
+
+    @property
+    def n_cells(self) -> int:
+        """The number of cells, ``prod(bins)``."""
+        return math.prod(self.bins)
+
+    def edges(self) -> list[np.ndarray]:
+        """The inner edges of each dimension (``bins - 1`` of them)."""
+        return [
+            np.linspace(lo, hi, b + 1)[1:-1]
+            for lo, hi, b in zip(self.lows, self.highs, self.bins, strict=True)
+        ]
+
+
+#: Default grids. MuJoCo indices are those of observations *with* positions
+#: (``exclude_current_positions_from_observation=False``), as ``make_env`` builds.
+EVAL_GRIDS: dict[str, Grid] = {
+    # (x, v): gymnasium's observation bounds.
+    "mountaincar": Grid((0, 1), (-1.2, -0.07), (0.6, 0.07), (12, 11)),
+    # (row, col): one cell per integer position.
+    "maze": Grid((0, 1), (-0.5, -0.5), (19.5, 19.5), (MAZE_SIZE, MAZE_SIZE)),
+    "open_grid": Grid((0, 1), (-0.5, -0.5), (19.5, 19.5), (MAZE_SIZE, MAZE_SIZE)),
+    # obs[0] = root x (qpos[0]), obs[6] = root x velocity (qvel[0]).
+    "hopper": Grid((0, 6), (-15.0, -5.0), (15.0, 5.0), (20, 15)),
+    # obs[0] = root x (qpos[0]), obs[9] = root x velocity (qvel[0]).
+    "halfcheetah": Grid((0, 9), (-50.0, -5.0), (50.0, 5.0), (20, 15)),
+    # obs[0], obs[1] = torso x, y (qpos[0], qpos[1]).
+    "ant": Grid((0, 1), (-20.0, -20.0), (20.0, 20.0), (20, 20)),
+}
+
+
+def _as_states(states: np.ndarray | Sequence[Sequence[float]]) -> np.ndarray:
+    states = np.asarray(states, dtype=np.float64)
+    if states.ndim != 2:
+        raise ValueError(f"states must be [T, D], got shape {states.shape}.")
+    return states
+
+
+def cell_indices(states: np.ndarray, grid: Grid) -> np.ndarray:
+    """The cell of each state: ``[T, len(grid.dims)]`` int64 bin indices.
+
+    Args:
+        states: ``[T, D]`` states (``D > max(grid.dims)``), finite.
+        grid: the grid.
+    """
+    states = _as_states(states)
+    if states.shape[1] <= max(grid.dims):
+        raise ValueError(
+            f"grid.dims {grid.dims} needs states with more than {max(grid.dims)} "
+            f"dimensions, got {states.shape[1]}."
+        )
+    chosen = states[:, list(grid.dims)]
+    if not np.isfinite(chosen).all():
+        raise ValueError("states hold NaN or inf in the grid's dimensions.")
+    return np.stack(
+        [np.digitize(chosen[:, k], e) for k, e in enumerate(grid.edges())], axis=1
+    ).astype(np.int64)
+
+
+def _flat_cells(states: np.ndarray, grid: Grid) -> np.ndarray:
+    cells = cell_indices(states, grid)
+    return np.ravel_multi_index(tuple(cells.T), grid.bins)
+
+
+def visited_cells(states: np.ndarray, grid: Grid) -> int:
+    """The number of distinct cells the states fall in."""
+    return int(np.unique(_flat_cells(states, grid)).size)
+
+
+def visited_pct(states: np.ndarray, grid: Grid) -> float:
+    """Visited cells as a percentage (0 to 100) of ``grid.n_cells``."""
+    return 100.0 * visited_cells(states, grid) / grid.n_cells
+
+
+def cumulative_visited(states: np.ndarray, grid: Grid) -> np.ndarray:
+    """``[T]`` int64: the number of distinct cells among the first ``t + 1`` states.
+
+    Non-decreasing; its last value is :func:`visited_cells`.
+    """
+    flat = _flat_cells(states, grid)
+    new = np.zeros(flat.shape, dtype=np.int64)
+    _, first = np.unique(flat, return_index=True)
+    new[first] = 1
+    return np.cumsum(new)
+
+
+def cell_entropy(states: np.ndarray, grid: Grid) -> float:
+    r"""Entropy (nats) of the empirical cell distribution, :math:`-\sum p \ln p`."""
+    flat = _flat_cells(states, grid)
+    if flat.size == 0:
+        raise ValueError("the entropy of no states is undefined.")
+    p = np.bincount(flat) / flat.size
+    p = p[p > 0]
+    return float(-(p * np.log(p)).sum())
+
+
+def exploration_metrics(states: np.ndarray, grid: Grid) -> dict[str, float | int]:
+    """``visited_cells``, ``visited_pct`` (0-100), ``entropy`` (nats), ``n_cells``."""
+    return {
+        "visited_cells": visited_cells(states, grid),
+        "visited_pct": visited_pct(states, grid),
+        "entropy": cell_entropy(states, grid),
+        "n_cells": grid.n_cells,
+    }
+
+
+# ---------------------------------------------------------------- task signals
+def _episodes(episodes: Iterable[np.ndarray], ndim: int) -> list[np.ndarray]:
+    out = [np.asarray(e, dtype=np.float64) for e in episodes]
+    if not out:
+        raise ValueError("no episodes given.")
+    for e in out:
+        if e.ndim != ndim or e.shape[0] == 0:
+            raise ValueError(
+                f"each episode must be a non-empty {ndim}-d array, got {e.shape}."
+            )
+    return out
+
+
+def mountaincar_flag_rate(
+    episodes_x: Iterable[np.ndarray], threshold: float = 0.5, within: int = 400
+) -> float:
+    """Fraction of episodes whose x reaches ``threshold`` within ``within`` steps.
+
+    Args:
+        episodes_x: one 1-d array of car positions per episode, ``x[0]`` the
+            reset state, ``x[k]`` the position after ``k`` steps (so
+            ``x[: within + 1]`` is searched).
+        threshold: the flag's position (gymnasium's ``goal_position``). Default 0.5.
+        within: step budget. Default 400 (the paper's Table 4 task).
+    """
+    eps = _episodes(episodes_x, 1)
+    return float(np.mean([bool((e[: within + 1] >= threshold).any()) for e in eps]))
+
+
+def maze_coverage(
+    positions: np.ndarray,
+    walls: np.ndarray = MAZE_WALLS,
+    goal: tuple[int, int] = GOAL,
+) -> dict[str, float | int | bool]:
+    """How much of a maze's free space the positions cover, and whether the goal.
+
+    Args:
+        positions: ``[T, 2]`` ``(row, col)`` positions (rounded to integers).
+        walls: ``[H, W]`` bool wall mask. Default :data:`MAZE_WALLS`.
+        goal: the goal cell. Default ``(19, 19)``.
+
+    Returns:
+        ``free_cells`` (free cells of the layout), ``visited_free_cells``,
+        ``coverage`` (their ratio, 0 to 1), ``reached_goal``.
+    """
+    positions = np.rint(_as_states(positions)).astype(np.int64)
+    walls = np.asarray(walls, dtype=bool)
+    inside = (positions >= 0).all(1) & (positions < walls.shape).all(1)
+    if not inside.all():
+        raise ValueError("positions outside the maze.")
+    if walls[positions[:, 0], positions[:, 1]].any():
+        raise ValueError("positions inside a wall.")
+    visited = {tuple(p) for p in positions.tolist()}
+    free = int((~walls).sum())
+    return {
+        "free_cells": free,
+        "visited_free_cells": len(visited),
+        "coverage": len(visited) / free,
+        "reached_goal": tuple(goal) in visited,
+    }
+
+
+def x_displacement(episodes: Iterable[np.ndarray], dim: int = 0) -> dict[str, float]:
+    """Farthest forward and backward move along one state dimension.
+
+    Args:
+        episodes: one ``[T_k, D]`` array of states per episode.
+        dim: the position dimension (0: root x for Hopper and HalfCheetah).
+
+    Returns:
+        ``forward``: the max over episodes of ``max(x - x[0])`` (``>= 0``);
+        ``backward``: the min over episodes of ``min(x - x[0])`` (``<= 0``).
+    """
+    eps = _episodes(episodes, 2)
+    moves = [e[:, dim] - e[0, dim] for e in eps]
+    return {
+        "forward": float(max(m.max() for m in moves)),
+        "backward": float(min(m.min() for m in moves)),
+    }
+
+
+def xy_distance(
+    episodes: Iterable[np.ndarray], dims: tuple[int, int] = (0, 1)
+) -> float:
+    """The max over episodes of the largest distance from the start in the plane.
+
+    Args:
+        episodes: one ``[T_k, D]`` array of states per episode.
+        dims: the x and y dimensions (Ant's torso: 0 and 1).
+    """
+    eps = _episodes(episodes, 2)
+    return float(
+        max(np.linalg.norm(e[:, dims] - e[0, dims], axis=1).max() for e in eps)
+    )
+
+
+def evaluate_episodes(name: str, episodes: Sequence[np.ndarray]) -> dict[str, Any]:
+    """Every metric of an env: the grid metrics plus that env's task signals.
+
+    Args:
+        name: an env name of ``make_env`` (a key of :data:`EVAL_GRIDS`).
+        episodes: one ``[T_k, D]`` array of states per episode, as returned by
+            :func:`rollout_episodes`. The grid metrics use all of their states,
+            concatenated in order.
+
+    Returns:
+        :func:`exploration_metrics`, plus ``flag_rate`` (MountainCar),
+        :func:`maze_coverage`'s keys (maze, open grid), ``forward`` and
+        ``backward`` (Hopper, HalfCheetah), ``xy_distance`` (Ant).
+    """
+    if name not in EVAL_GRIDS:
+        raise ValueError(f"Unknown env name {name!r}; valid names: {list(EVAL_GRIDS)}.")
+    eps = _episodes(episodes, 2)
+    states = np.concatenate(eps)
+    metrics: dict[str, Any] = exploration_metrics(states, EVAL_GRIDS[name])
+    if name == "mountaincar":
+        metrics["flag_rate"] = mountaincar_flag_rate([e[:, 0] for e in eps])
+    elif name == "maze":
+        metrics.update(maze_coverage(states[:, :2]))
+    elif name == "open_grid":
+        metrics.update(maze_coverage(states[:, :2], np.zeros_like(MAZE_WALLS)))
+    elif name in ("hopper", "halfcheetah"):
+        metrics.update(x_displacement(eps, 0))
+    else:  # ant
+        metrics["xy_distance"] = xy_distance(eps, (0, 1))
+    return metrics
+
+
+# ------------------------------------------------------------ TorchRL glue
+def episodes_from_rollout(rollout: Any, key: str = "observation") -> list[np.ndarray]:
+    """Cuts a rollout (a TensorDict ``[*B, T]``) into its episodes' states.
+
+    An episode is ``[s_0, s_1, ..., s_end]``: its reset state (``rollout[key]``
+    at its first step) and every state reached (``rollout["next", key]``),
+    the final one included: a state where the episode terminated (MountainCar's
+    flag) is counted. Episodes end where ``("next", "done")`` is true; the last
+    one may be unfinished. Batched rollouts are cut env by env (env 0 first).
+
+    Returns:
+        a list of ``[T_k + 1, D]`` float64 arrays.
+    """
+    batch = tuple(rollout.batch_size)
+    if not batch:
+        raise ValueError("the rollout has no time dimension.")
+    steps = batch[-1]
+
+    def _array(k: Any) -> np.ndarray:
+        return rollout[k].detach().cpu().numpy().astype(np.float64)
+
+    obs = _array(key)
+    width = math.prod(obs.shape[len(batch) :])
+    obs = obs.reshape(-1, steps, width)
+    nxt = _array(("next", key)).reshape(obs.shape)
+    done = _array(("next", "done")).reshape(obs.shape[0], steps).astype(bool)
+    episodes = []
+    for o, n, d in zip(obs, nxt, done, strict=True):
+        start = 0
+        for t in range(steps):
+            if d[t] or t == steps - 1:
+                episodes.append(
+                    np.concatenate([o[start : start + 1], n[start : t + 1]])
+                )
+                start = t + 1
+    return episodes
+
+
+def rollout_episodes(
+    env: Any,
+    n_steps: int,
+    policy: Callable | None = None,
+    *,
+    seed: int | None = None,
+    key: str = "observation",
+) -> list[np.ndarray]:
+    """Runs ``policy`` (random actions if ``None``) for ``n_steps``, ignoring ``done``.
+
+    Calls ``env.rollout(n_steps, policy, break_when_any_done=False)`` (the env
+    resets itself after every episode end) and returns
+    :func:`episodes_from_rollout` of it. With ``seed``, the env is seeded and
+    the rollout runs under a forked torch RNG seeded with ``seed`` (random
+    actions come from torch's global generator), so the call is reproducible and
+    leaves the caller's RNG untouched. Choose the policy's exploration mode
+    yourself (e.g. under ``torchrl.envs.utils.set_exploration_type``).
+
+    Args:
+        env: a TorchRL env, e.g. from :func:`~torchrl_maxconddiv.envs.make_env`.
+        n_steps: the number of steps (per env of a batched env).
+        policy: a TorchRL policy, or ``None`` for ``env.rand_action``.
+        seed: optional seed, see above.
+        key: the observation key.
+    """
+    fork = torch.random.fork_rng(devices=[]) if seed is not None else None
+    with fork or contextlib.nullcontext():
+        if seed is not None:
+            env.set_seed(seed)
+            torch.manual_seed(seed)
+        rollout = env.rollout(n_steps, policy, break_when_any_done=False)
+    return episodes_from_rollout(rollout, key)
