@@ -10,7 +10,7 @@ TORCH_SPEC ?= torch==2.13.0
 
 setup:
 	$(PYTHON) -m pip install --quiet "$(TORCH_SPEC)"
-	$(PYTHON) -m pip install --quiet -e ".[test]"
+	$(PYTHON) -m pip install --quiet -e ".[test,experiments]"
 
 demo: setup
 	$(PYTHON) -m torchrl_maxconddiv.demo
