@@ -285,11 +285,6 @@ class TestMakeEnv:
         assert env.action_spec.shape == (ACTION_DIMS[name],)
         assert env.full_reward_spec["intrinsic_reward"].shape == (1,)
 
-    @pytest.mark.xfail(
-        strict=True,
-        reason="RoundTransform (a UnaryTransform) rebuilds the action and "
-        "observation specs from zeros, so the [-1, 1] action bounds are lost",
-    )
     @pytest.mark.parametrize("name", ["hopper", "mountaincar"])
     def test_rounding_keeps_the_spec_bounds(self, name):
         env, base = make_env(name), make_env(name, rounding=False)

@@ -619,8 +619,9 @@ class RoundTransform(UnaryTransform):
     The paper's observation noise: "rounding state and action values to two
     decimal places". Observations are rounded in the data the agent sees; actions
     are rounded on their way to the env (the policy's own action is what the
-    rollout records). Put it *before* :class:`MaxCondDivTransform` so that the
-    window holds rounded values. Integer tensors pass through unchanged.
+    rollout records). The specs, bounds included, are left as they are. Put it
+    *before* :class:`MaxCondDivTransform` so that the window holds rounded values.
+    Integer tensors pass through unchanged.
 
     Args:
         decimals: number of decimal places. Default 2.
@@ -660,3 +661,12 @@ class RoundTransform(UnaryTransform):
             fn=fn,
         )
         self.decimals = decimals
+
+    # Rounding keeps shape, dtype and (for bounds that are multiples of
+    # 10**-decimals, as in every env used here) the bounds: keep the specs as they
+    # are. UnaryTransform would rebuild them from zeros and drop the bounds.
+    def transform_output_spec(self, output_spec: Composite) -> Composite:
+        return output_spec
+
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        return input_spec
