@@ -146,8 +146,22 @@ def _log_kernels(
     return log_k.clamp_min(floor), log_kl.clamp_min(floor)
 
 
+# exp() of arguments below about -708 (float64) underflows, and on common CPUs
+# that is ~100x slower per element than a normal exp. Arguments are clamped here:
+# a term below exp(-700) relative to the largest one changes a sum by < 1e-300.
+_EXP_MIN = -700.0
+
+
+def _exp(values: Tensor) -> Tensor:
+    return torch.exp(values.clamp_min(_EXP_MIN))
+
+
 def _masked_lse(values: Tensor, mask: Tensor) -> Tensor:
-    return values.masked_fill(~mask, float("-inf")).logsumexp(-1)
+    """logsumexp over the last dim of the entries in ``mask`` (-inf if none)."""
+    top = values.masked_fill(~mask, float("-inf")).amax(-1, keepdim=True)
+    top = top.clamp_min(_floor(values.dtype))  # all masked: no -inf - -inf
+    total = torch.where(mask, _exp(values - top), 0.0).sum(-1)
+    return torch.where(total > 0, total.log() + top.squeeze(-1), float("-inf"))
 
 
 def _membership(start: Tensor, length: Tensor, width: int) -> tuple[Tensor, Tensor]:
@@ -240,10 +254,10 @@ def step(
     add_log = torch.stack([log_k[:, 1], log_k_p, log_kl[:, 1], log_kl_p], 1)
     add_on = torch.stack([move, active, move, active], 1)[:, :, None]
     zero = mant.new_zeros(())
-    mant = mant - torch.where(sub_on, torch.exp(sub_log - scale), zero)
+    mant = mant - torch.where(sub_on, _exp(sub_log - scale), zero)
     new_scale = torch.where(add_on, torch.maximum(scale, add_log), scale)
-    mant = mant * torch.exp(scale - new_scale) + torch.where(
-        add_on, torch.exp(add_log - new_scale), zero
+    mant = mant * _exp(scale - new_scale) + torch.where(
+        add_on, _exp(add_log - new_scale), zero
     )
     scale = new_scale
 
