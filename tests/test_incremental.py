@@ -144,21 +144,6 @@ class TestIncremental:
         expected, _ = trajectory_ccsd(z, done, x_dim, width // 2, 1.0, max_windows=4096)
         torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-8)
 
-    @pytest.mark.parametrize(
-        "device",
-        [
-            "cpu",
-            pytest.param(
-                "cuda",
-                marks=[
-                    pytest.mark.gpu,
-                    pytest.mark.skipif(
-                        not torch.cuda.is_available(), reason="needs CUDA"
-                    ),
-                ],
-            ),
-        ],
-    )
     def test_device(self, device):
         z, done = random_rollout(2, 60, 3, 2, seed=6)
         expected = exact_rewards(z, done, 5, 8, 1.0, 1.0)

@@ -264,21 +264,6 @@ class TestMaxCondDivTransform:
         assert window_sized_keys(batches[0]) == []
         assert_matches_reference(batches[0].unsqueeze(0))
 
-    @pytest.mark.parametrize(
-        "device",
-        [
-            "cpu",
-            pytest.param(
-                "cuda",
-                marks=[
-                    pytest.mark.gpu,
-                    pytest.mark.skipif(
-                        not torch.cuda.is_available(), reason="needs CUDA"
-                    ),
-                ],
-            ),
-        ],
-    )
     def test_device(self, device):
         env = make_env(max_steps=9, device=device)
         data = env.rollout(20, break_when_any_done=False)
