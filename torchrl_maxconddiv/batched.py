@@ -21,7 +21,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from torchrl_maxconddiv.functional import log_gaussian_kernel
+from torchrl_maxconddiv.functional import log_gaussian_kernel, logsumexp
 
 __all__ = ["Carry", "masked_ccsd", "trajectory_ccsd"]
 
@@ -71,16 +71,15 @@ def masked_ccsd(
     sigma_y = sigma if sigma_y is None else sigma_y
     log_k = log_gaussian_kernel(x, x, sigma)
     log_kl = log_k + log_gaussian_kernel(y, y, sigma_y)
-    neg_inf = float("-inf")
 
     def row_sums(values: Tensor, columns: Tensor) -> Tensor:
-        return values.masked_fill(~columns[..., None, :], neg_inf).logsumexp(-1)
+        return logsumexp(values, -1, columns[..., None, :].expand_as(values))
 
     a_f, a_c = row_sums(log_k, former), row_sums(log_k, current)
     b_f, b_c = row_sums(log_kl, former), row_sums(log_kl, current)
 
     def over(values: Tensor, rows: Tensor) -> Tensor:
-        return values.masked_fill(~rows, neg_inf).logsumexp(-1)
+        return logsumexp(values, -1, rows)
 
     reward = (over(b_f - a_f - a_f, former) - over(b_c - a_f - a_c, former)) + (
         over(b_c - a_c - a_c, current) - over(b_f - a_c - a_f, current)

@@ -24,7 +24,14 @@ from numbers import Real
 import torch
 from torch import Tensor
 
-__all__ = ["ccsd", "joint_csd", "log_gaussian_kernel"]
+__all__ = ["ccsd", "joint_csd", "log_gaussian_kernel", "logsumexp"]
+
+# exp() of arguments below about -708 (float64) underflows, and on common CPUs an
+# underflowing exp is ~100x slower per element than a normal one (measured here).
+# logsumexp clamps exp arguments at EXP_MIN relative to the largest term: each
+# clamped term then counts exp(-700) ~ 1e-304 of the largest instead of less, so
+# a sum of n terms moves by at most n * 1e-304 relative.
+EXP_MIN = -700.0
 
 
 def log_gaussian_kernel(a: Tensor, b: Tensor, sigma: float) -> Tensor:
@@ -59,6 +66,32 @@ def log_gaussian_kernel(a: Tensor, b: Tensor, sigma: float) -> Tensor:
     # Beyond ~1e19 sigma (float32) the square overflows to -inf, and -inf - -inf
     # would give NaN downstream: floor at a finite value (exp of it is 0 anyway).
     return log_k.clamp_min(torch.finfo(log_k.dtype).min / 64)
+
+
+def logsumexp(values: Tensor, dim: int = -1, mask: Tensor | None = None) -> Tensor:
+    """``log(sum(exp(values)))`` over ``dim``, optionally over ``mask`` only.
+
+    Like :func:`torch.logsumexp` but with exp arguments clamped at ``EXP_MIN``
+    relative to the maximum (see above), which keeps it on the fast path of
+    ``exp``. Entries outside ``mask`` are ignored; with none left the result is
+    ``-inf``.
+
+    Examples:
+        >>> v = torch.tensor([0.0, -1e6, 1.0])
+        >>> logsumexp(v)
+        tensor(1.3133)
+        >>> logsumexp(v, mask=torch.tensor([False, True, False]))
+        tensor(-1000000.)
+    """
+    if mask is None:
+        top = values.amax(dim, keepdim=True)
+        total = (values - top).clamp_min(EXP_MIN).exp().sum(dim)
+        return total.log() + top.squeeze(dim)
+    top = values.masked_fill(~mask, float("-inf")).amax(dim, keepdim=True)
+    top = top.clamp_min(torch.finfo(values.dtype).min)  # nothing left: no -inf - -inf
+    terms = (values - top).clamp_min(EXP_MIN).exp()
+    total = torch.where(mask, terms, 0.0).sum(dim)
+    return torch.where(total > 0, total.log() + top.squeeze(dim), float("-inf"))
 
 
 def ccsd(
@@ -135,15 +168,15 @@ def ccsd(
     lkl_cf = lkl_fc.mT.contiguous()
 
     # Row sums (over i) for every row j, in log space.
-    k_ff, k_fc = lk_ff.logsumexp(-1), lk_fc.logsumexp(-1)  # rows j in F
-    k_cc, k_cf = lk_cc.logsumexp(-1), lk_cf.logsumexp(-1)  # rows j in C
+    k_ff, k_fc = logsumexp(lk_ff), logsumexp(lk_fc)  # rows j in F
+    k_cc, k_cf = logsumexp(lk_cc), logsumexp(lk_cf)  # rows j in C
 
     # The same expression shape for the self and the cross terms, so that
     # identical halves cancel bit for bit.
-    log_s_f = (lkl_ff.logsumexp(-1) - k_ff - k_ff).logsumexp(-1)
-    log_s_c = (lkl_cc.logsumexp(-1) - k_cc - k_cc).logsumexp(-1)
-    log_x_fc = (lkl_fc.logsumexp(-1) - k_ff - k_fc).logsumexp(-1)
-    log_x_cf = (lkl_cf.logsumexp(-1) - k_cc - k_cf).logsumexp(-1)
+    log_s_f = logsumexp(logsumexp(lkl_ff) - k_ff - k_ff)
+    log_s_c = logsumexp(logsumexp(lkl_cc) - k_cc - k_cc)
+    log_x_fc = logsumexp(logsumexp(lkl_fc) - k_ff - k_fc)
+    log_x_cf = logsumexp(logsumexp(lkl_cf) - k_cc - k_cf)
     return (log_s_f - log_x_fc) + (log_s_c - log_x_cf)
 
 
@@ -186,9 +219,9 @@ def joint_csd(
     lg_ff = log_gaussian_kernel(xf, xf, sigma_x) + log_gaussian_kernel(yf, yf, sigma_y)
     lg_cc = log_gaussian_kernel(xc, xc, sigma_x) + log_gaussian_kernel(yc, yc, sigma_y)
     lg_fc = log_gaussian_kernel(xf, xc, sigma_x) + log_gaussian_kernel(yf, yc, sigma_y)
-    self_f = lg_ff.flatten(-2).logsumexp(-1)
-    self_c = lg_cc.flatten(-2).logsumexp(-1)
-    cross = lg_fc.flatten(-2).logsumexp(-1)
+    self_f = logsumexp(lg_ff.flatten(-2))
+    self_c = logsumexp(lg_cc.flatten(-2))
+    cross = logsumexp(lg_fc.flatten(-2))
     return (self_f - cross) + (self_c - cross)
 
 

@@ -44,6 +44,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from torchrl_maxconddiv.functional import EXP_MIN, logsumexp
+
 __all__ = ["SlidingState", "end_episodes", "init_state", "step", "window_view"]
 
 _A_F, _A_C, _B_F, _B_C = range(4)
@@ -146,22 +148,12 @@ def _log_kernels(
     return log_k.clamp_min(floor), log_kl.clamp_min(floor)
 
 
-# exp() of arguments below about -708 (float64) underflows, and on common CPUs
-# that is ~100x slower per element than a normal exp. Arguments are clamped here:
-# a term below exp(-700) relative to the largest one changes a sum by < 1e-300.
-_EXP_MIN = -700.0
-
-
 def _exp(values: Tensor) -> Tensor:
-    return torch.exp(values.clamp_min(_EXP_MIN))
+    return torch.exp(values.clamp_min(EXP_MIN))  # see functional.EXP_MIN
 
 
 def _masked_lse(values: Tensor, mask: Tensor) -> Tensor:
-    """logsumexp over the last dim of the entries in ``mask`` (-inf if none)."""
-    top = values.masked_fill(~mask, float("-inf")).amax(-1, keepdim=True)
-    top = top.clamp_min(_floor(values.dtype))  # all masked: no -inf - -inf
-    total = torch.where(mask, _exp(values - top), 0.0).sum(-1)
-    return torch.where(total > 0, total.log() + top.squeeze(-1), float("-inf"))
+    return logsumexp(values, -1, mask)
 
 
 def _membership(start: Tensor, length: Tensor, width: int) -> tuple[Tensor, Tensor]:

@@ -1,0 +1,321 @@
+"""Q-learning on the intrinsic reward alone (MountainCar, maze, open grid).
+
+The paper trains a Q-learning agent with discount 0.9 on MaxCondDiv's reward
+for the discrete envs (Section 4.2, Appendix B.3); it gives no other
+hyper-parameter. This is TorchRL's DQN: a :class:`~torchrl.modules.QValueActor`
+(one-hot actions), :class:`~torchrl.modules.EGreedyModule` exploration, a
+:class:`~torchrl.data.TensorDictReplayBuffer` on a
+:class:`~torchrl.data.LazyTensorStorage`, :class:`~torchrl.objectives.DQNLoss`
+with a target network kept by :class:`~torchrl.objectives.SoftUpdate`, and a
+:class:`~torchrl.collectors.Collector` over the run's batched env. The loop of
+:func:`train_dqn` reads top to bottom; ``docs/training.md`` explains every
+option and logged metric.
+
+Examples:
+    >>> import tempfile
+    >>> config = DQNConfig(env="maze", frames=200, num_envs=2, frames_per_batch=50,
+    ...                    init_random_frames=50, eval_steps=50,
+    ...                    checkpoint_eval_steps=0, progress_every=0)
+    >>> with tempfile.TemporaryDirectory() as out:
+    ...     metrics = train_dqn(config, out + "/run")
+    >>> metrics["frames"], metrics["method"]
+    (200, 'maxconddiv')
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+from tensordict.nn import TensorDictSequential
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.modules import MLP, EGreedyModule, QValueActor
+from torchrl.objectives import DQNLoss, SoftUpdate
+
+from torchrl_maxconddiv.trainers.common import (
+    CHECKPOINT_VERSION,
+    ConfigError,
+    Progress,
+    RunConfig,
+    RunFolder,
+    TrainStats,
+    batch_frames,
+    check_choice,
+    check_config,
+    check_int,
+    check_positive,
+    checkpoint_due,
+    checkpoint_eval,
+    finish_run,
+    load_checkpoint,
+    load_rng_state,
+    make_logger,
+    make_train_env,
+    policy_in_key,
+    restore_collector,
+    restore_logger,
+    rng_state,
+    seed_everything,
+    snapshot_collector,
+)
+
+__all__ = ["DQNConfig", "train_dqn"]
+
+_ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
+
+
+@dataclass
+class DQNConfig(RunConfig):
+    """DQN on the MaxCondDiv reward. Only ``gamma`` comes from the paper."""
+
+    #: Discount (the paper's Q-learning oracle: 0.9).
+    gamma: float = 0.9
+    #: Frames per collected batch, all sub-envs together (a multiple of
+    #: ``num_envs``).
+    frames_per_batch: int = 100
+    #: Gradient steps after each batch (100 frames / 25 = one step per 4 frames).
+    updates_per_batch: int = 25
+    #: Minibatch size sampled from the replay buffer.
+    batch_size: int = 128
+    #: Replay buffer capacity in frames (the default keeps the paper's whole
+    #: 50,000-step budget).
+    buffer_size: int = 50_000
+    #: Uniform random actions for the first frames (no gradient step before).
+    init_random_frames: int = 1_000
+    #: Adam learning rate.
+    lr: float = 1e-3
+    #: Hidden layer widths of the Q-network.
+    hidden: tuple[int, ...] = (64, 64)
+    #: Activation of the hidden layers: ``"relu"`` or ``"tanh"``.
+    activation: Literal["relu", "tanh"] = "relu"
+    #: Epsilon-greedy: epsilon at the start, at the end, and the frames it takes
+    #: to go (linearly) from one to the other.
+    eps_init: float = 1.0
+    eps_end: float = 0.05
+    eps_decay_frames: int = 10_000
+    #: Target network update ``target <- (1 - tau) target + tau online`` after
+    #: every gradient step (``SoftUpdate``).
+    target_tau: float = 0.01
+    #: TD loss: ``"smooth_l1"`` (Huber) or ``"l2"``.
+    loss_function: Literal["smooth_l1", "l2"] = "smooth_l1"
+    #: Gradient norm clipping.
+    max_grad_norm: float = 10.0
+
+    @property
+    def algorithm(self) -> str:
+        return "dqn"
+
+    def resolved(self) -> dict[str, Any]:
+        return {"frames_per_batch": batch_frames(self.frames_per_batch, self)}
+
+
+def check_dqn_config(config: DQNConfig) -> None:
+    """Validates a :class:`DQNConfig`; raises ``ConfigError`` naming the field."""
+    check_config(config)
+    if config.env not in ("maze", "open_grid", "mountaincar"):
+        raise ConfigError(
+            "env", f"DQN needs discrete actions: {config.env!r} is continuous."
+        )
+    check_positive("gamma", config.gamma)
+    if config.gamma >= 1:
+        raise ConfigError("gamma", f"must be < 1, got {config.gamma!r}.")
+    check_int("frames_per_batch", config.frames_per_batch, 1)
+    if config.frames_per_batch % config.num_envs:
+        raise ConfigError(
+            "frames_per_batch",
+            f"must be a multiple of num_envs={config.num_envs}, got "
+            f"{config.frames_per_batch}.",
+        )
+    check_int("updates_per_batch", config.updates_per_batch, 0)
+    check_int("batch_size", config.batch_size, 1)
+    check_int("buffer_size", config.buffer_size, 1)
+    check_int("init_random_frames", config.init_random_frames, 0)
+    check_positive("lr", config.lr)
+    if not config.hidden or any(not isinstance(h, int) or h < 1 for h in config.hidden):
+        raise ConfigError("hidden", f"must be positive ints, got {config.hidden!r}.")
+    check_choice("activation", config.activation, tuple(_ACTIVATIONS))
+    for name in ("eps_init", "eps_end"):
+        value = getattr(config, name)
+        check_positive(name, value, allow_zero=True)
+        if value > 1:
+            raise ConfigError(name, f"must be in [0, 1], got {value!r}.")
+    check_int("eps_decay_frames", config.eps_decay_frames, 1)
+    check_positive("target_tau", config.target_tau)
+    if config.target_tau > 1:
+        raise ConfigError("target_tau", f"must be in (0, 1], got {config.target_tau}.")
+    check_choice("loss_function", config.loss_function, ("smooth_l1", "l2"))
+    check_positive("max_grad_norm", config.max_grad_norm)
+
+
+def train_dqn(
+    config: DQNConfig,
+    out: str | os.PathLike,
+    *,
+    resume: bool = False,
+    stop_after_batches: int | None = None,
+) -> dict[str, Any] | None:
+    """Trains DQN on the intrinsic reward, evaluates it, writes the run folder.
+
+    Args:
+        config: the run's options.
+        out: the run folder (created; it must be new or empty unless ``resume``).
+
+    Keyword Args:
+        resume: continue the unfinished run in ``out`` from its last checkpoint
+            (``config`` must be the one in ``out/config.json``).
+        stop_after_batches: stop after this many batches of *this call*, as if
+            the process were killed there (no checkpoint is written; the run
+            stays unfinished), and return ``None``: for tests of resume.
+
+    Returns:
+        the final metrics (also in ``out/metrics.json``), or ``None`` when stopped
+        by ``stop_after_batches``.
+    """
+    check_dqn_config(config)
+    run = RunFolder(out)
+    checkpoint = load_checkpoint(run.open_for_resume()[1]) if resume else None
+    if not resume:
+        run.create(config)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        return _train(config, run, checkpoint, stop_after_batches)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(config, run, checkpoint, stop_after_batches):
+    seed_everything(config.seed)
+    frames_per_batch = batch_frames(config.frames_per_batch, config)
+
+    # The env: sub-envs stepped together; ("next", "reward") is the intrinsic reward.
+    env = make_train_env(config)
+    action_spec = env.action_spec_unbatched
+
+    # The Q-network and the epsilon-greedy policy.
+    q_net = MLP(
+        in_features=env.observation_spec[policy_in_key(env)].shape[-1],
+        out_features=action_spec.shape[-1],
+        num_cells=list(config.hidden),
+        activation_class=_ACTIVATIONS[config.activation],
+    )
+    actor = QValueActor(q_net, in_keys=[policy_in_key(env)], spec=action_spec)
+    egreedy = EGreedyModule(
+        action_spec,
+        eps_init=config.eps_init,
+        eps_end=config.eps_end,
+        annealing_num_steps=config.eps_decay_frames,
+    )
+    policy = TensorDictSequential(actor, egreedy)
+
+    # The loss (TD(0) with a target network), the target updater, the optimiser.
+    loss_module = DQNLoss(
+        actor,
+        loss_function=config.loss_function,
+        delay_value=True,
+        action_space=action_spec,
+    )
+    loss_module.make_value_estimator(gamma=config.gamma)
+    target_updater = SoftUpdate(loss_module, tau=config.target_tau)
+    optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.lr)
+
+    # The replay buffer (uniform sampling) and the collector.
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(config.buffer_size), batch_size=config.batch_size
+    )
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=frames_per_batch,
+        total_frames=config.frames,
+        init_random_frames=config.init_random_frames,
+    )
+    logger = make_logger(config, run)
+    stats = TrainStats(config.env)
+    batches, train_seconds = 0, 0.0
+
+    # Resume: every piece of state, the RNGs last.
+    if checkpoint is not None:
+        policy.load_state_dict(checkpoint["policy"])
+        loss_module.load_state_dict(checkpoint["loss"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        buffer.load_state_dict(checkpoint["buffer"])
+        restore_collector(collector, env, checkpoint["collector"])
+        restore_logger(logger, checkpoint["logger"], run)
+        stats.load_state_dict(checkpoint["stats"])
+        batches, train_seconds = checkpoint["batches"], checkpoint["train_seconds"]
+        load_rng_state(checkpoint["rng"])
+
+    def save_checkpoint(frames: int) -> None:
+        state = {
+            "version": CHECKPOINT_VERSION,
+            "frames": frames,
+            "batches": batches,
+            "train_seconds": train_seconds + time.perf_counter() - start,
+            "policy": policy.state_dict(),
+            "loss": loss_module.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "buffer": buffer.state_dict(),
+            "collector": snapshot_collector(collector, env),
+            "logger": logger.state_dict(),
+            "stats": stats.state_dict(),
+            "rng": rng_state(),
+        }
+        run.save_checkpoint(state, frames)
+
+    frames = collector._frames
+    progress = Progress(config.frames, frames, config.progress_every)
+    start = time.perf_counter()
+    stopped, batches_this_call = False, 0
+    for batch in collector:
+        frames = collector._frames
+        batches += 1
+        batches_this_call += 1
+        buffer.extend(batch.reshape(-1))
+
+        # Gradient steps, once the random warm-up frames are in the buffer.
+        losses = []
+        if frames > config.init_random_frames:
+            for _ in range(config.updates_per_batch):
+                sample = buffer.sample()
+                loss = loss_module(sample)["loss"]
+                optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(loss_module.parameters(), config.max_grad_norm)
+                optimizer.step()
+                target_updater.step()
+                losses.append(loss.detach())
+        egreedy.step(batch.numel())
+        collector.update_policy_weights_()
+
+        extra = {"train/epsilon": egreedy.eps.item()}
+        if losses:
+            extra["train/loss"] = torch.stack(losses).mean().item()
+        metrics = stats.log_batch(logger, batch, frames, extra)
+        progress.update(frames, metrics)
+
+        if checkpoint_due(frames, batch.numel(), config):
+            checkpoint_eval(config, policy, logger, frames)
+            save_checkpoint(frames)
+        if stop_after_batches is not None and batches_this_call >= stop_after_batches:
+            stopped = frames < config.frames
+            break
+    progress.close()
+    train_seconds += time.perf_counter() - start
+    collector.shutdown()
+    if stopped:
+        return None
+    return finish_run(
+        config,
+        run,
+        policy,
+        frames=frames,
+        train_seconds=train_seconds,
+        stats=stats,
+        logger=logger,
+    )
