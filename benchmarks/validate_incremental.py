@@ -64,7 +64,9 @@ def main(argv=None) -> int:
         expected, _ = trajectory_ccsd(
             z, done, x_dim, width // 2, sigma, max_windows=max(1, 2**22 // width**2)
         )
-        rel = (got - expected).abs() / expected.abs().clamp_min(1e-12)
+        err = (got - expected).abs()
+        rel = err / expected.abs().clamp_min(1e-12)
+        worst = int(rel.argmax())
         rows.append(
             {
                 "envs": n_envs,
@@ -73,6 +75,8 @@ def main(argv=None) -> int:
                 "d": f"{x_dim}+{ds}",
                 "episodes_ended": int(done.sum()),
                 "max_rel_err": float(rel.max()),
+                "reward_at_max_rel_err": float(expected.flatten()[worst]),
+                "max_abs_err": float(err.max()),
                 "median_rel_err": float(rel.median()),
                 "max_abs_reward": float(expected.abs().max()),
                 "all_finite": bool(torch.isfinite(got).all()),
