@@ -25,6 +25,9 @@ Objectives:
     :func:`torchrl_maxconddiv.joint_csd` of the FIFO window.
 ``maxcondiv``
     :func:`torchrl_maxconddiv.ccsd` of the FIFO window.
+``maxent_kde`` (an ablation, not in the default run)
+    the Rényi-2 entropy of a Gaussian KDE (width ``sigma``) of all visited
+    states, instead of the histogram's Shannon entropy.
 
 The window holds the last ``n = min(t + 1, window)`` transitions, the candidate
 one included. With ``split="halves"`` (the default) former = the oldest
@@ -66,15 +69,17 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from torchrl_maxconddiv.functional import ccsd, joint_csd
+from torchrl_maxconddiv.functional import ccsd, joint_csd, log_gaussian_kernel
 
 __all__ = [
+    "ALL_POLICIES",
     "POLICIES",
     "SPLITS",
     "START",
     "candidate_directions",
     "entropy_scores",
     "greedy_choice",
+    "kde_entropy_scores",
     "main",
     "plot_fireworks",
     "run_thought_experiment",
@@ -83,8 +88,11 @@ __all__ = [
     "window_scores",
 ]
 
-#: The policies, in the order of the paper's Fig. 2.
+#: The paper's policies, in the order of its Fig. 2 (the default run).
 POLICIES: tuple[str, ...] = ("random", "maxent", "maxjdiv", "maxcondiv")
+#: Every policy: the paper's, then ablations (``maxent_kde``: see
+#: :func:`kde_entropy_scores`).
+ALL_POLICIES: tuple[str, ...] = (*POLICIES, "maxent_kde")
 #: Where every trial starts.
 START: tuple[float, float] = (100.0, 100.0)
 
@@ -93,6 +101,7 @@ _LABELS = {
     "maxent": "MaxEnt",
     "maxjdiv": "MaxJDiv",
     "maxcondiv": "MaxCondDiv",
+    "maxent_kde": "MaxEnt (KDE Rényi-2)",
 }
 _DIVERGENCES: dict[str, Callable[..., Tensor]] = {
     "maxjdiv": joint_csd,
@@ -231,6 +240,50 @@ def entropy_scores(states: Tensor, candidates: Tensor) -> Tensor:
     return math.log(n) - sum_nlogn / n
 
 
+def kde_entropy_scores(
+    states: Tensor, candidates: Tensor, sigma: float = 1.0
+) -> Tensor:
+    r"""Rényi-2 entropy of a Gaussian KDE of the visited states, per candidate.
+
+    An ablation of ``maxent`` (policy ``maxent_kde``): with the ``N = t + 2``
+    states :math:`s_0, \dots, s_t, s_t + a`,
+
+    .. math::
+
+        H_2 = -\log \frac{1}{N^2} \sum_{i, j} \exp\left(
+            -\frac{\lVert s_i - s_j \rVert^2}{2 \sigma^2}\right),
+
+    the kernel's normalising constant left out (it shifts every candidate alike).
+    Unlike the histogram, it tells apart new states by how far they lie from the
+    visited ones.
+
+    Args:
+        states: ``s_0 .. s_t``, ``[trials, t + 1, 2]``.
+        candidates: ``[trials, K, 2]``.
+        sigma: kernel width.
+
+    Returns:
+        ``[trials, K]``.
+
+    Examples:
+        >>> states = torch.tensor([[[0.0, 0.0], [1.0, 0.0]]], dtype=torch.float64)
+        >>> back_ahead = torch.tensor([[[-1.0, 0.0], [1.0, 0.0]]], dtype=torch.float64)
+        >>> s = kde_entropy_scores(states, back_ahead)
+        >>> bool(s[0, 1] > s[0, 0])  # ahead is farther from the visited states
+        True
+    """
+    n = states.shape[-2] + 1
+    log_old = log_gaussian_kernel(states, states, sigma).flatten(-2).logsumexp(-1)
+    new = states[:, -1:] + candidates
+    log_new = log_gaussian_kernel(new, states, sigma).logsumexp(-1)
+    log_total = torch.stack(
+        torch.broadcast_tensors(
+            log_old[:, None], log_new + math.log(2), torch.zeros_like(log_new)
+        )
+    ).logsumexp(0)
+    return 2 * math.log(n) - log_total
+
+
 def greedy_choice(scores: Tensor, generator: torch.Generator) -> Tensor:
     """Index of the best candidate per row; ties broken uniformly at random.
 
@@ -268,12 +321,12 @@ def simulate(
     """Roll out one policy in all trials at once.
 
     Args:
-        policy: one of :data:`POLICIES`.
+        policy: one of :data:`ALL_POLICIES`.
         trials: number of independent trials.
         steps: moves per trial.
         generator: the only source of randomness.
         n_directions: candidates per step of the greedy policies.
-        sigma: kernel width of ``maxjdiv`` and ``maxcondiv``.
+        sigma: kernel width of ``maxjdiv``, ``maxcondiv`` and ``maxent_kde``.
         window: their window size ``2 tau``.
         split: their former/current split (see :func:`window_scores`).
 
@@ -299,6 +352,8 @@ def simulate(
             cand = candidate_directions(trials, n_directions, generator)
             if policy == "maxent":
                 scores = entropy_scores(states[:, : t + 1], cand)
+            elif policy == "maxent_kde":
+                scores = kde_entropy_scores(states[:, : t + 1], cand, sigma=sigma)
             else:
                 scores = window_scores(
                     states[:, : t + 1],
@@ -364,7 +419,8 @@ def trajectory_metrics(trajectories: np.ndarray) -> dict[str, float]:
 
 def _policy_seed(seed: int, policy: str) -> int:
     """A per-policy seed: a subset of policies reproduces the full run's trials."""
-    state = np.random.SeedSequence([seed, POLICIES.index(policy)]).generate_state(1)
+    index = ALL_POLICIES.index(policy)
+    state = np.random.SeedSequence([seed, index]).generate_state(1)
     return int(state[0])
 
 
@@ -373,12 +429,14 @@ def _check_policies(policies: Sequence[str]) -> list[str]:
         policies = [policies]
     policies = list(policies)
     if not policies:
-        raise ValueError(f"policies must name at least one of {', '.join(POLICIES)}.")
-    unknown = [p for p in policies if p not in POLICIES]
+        raise ValueError(
+            f"policies must name at least one of {', '.join(ALL_POLICIES)}."
+        )
+    unknown = [p for p in policies if p not in ALL_POLICIES]
     if unknown:
         raise ValueError(
             f"unknown policy {', '.join(map(repr, unknown))}; "
-            f"choose from {', '.join(POLICIES)}."
+            f"choose from {', '.join(ALL_POLICIES)}."
         )
     if len(set(policies)) != len(policies):
         raise ValueError(f"policies must not repeat, got {policies}.")
@@ -450,7 +508,7 @@ def run_thought_experiment(
     """Run the thought experiment for each policy.
 
     Args:
-        policies: names from :data:`POLICIES`.
+        policies: names from :data:`ALL_POLICIES` (default: the paper's four).
         trials: trials per policy (the paper: 100).
         steps: unit moves per trial (the paper: 200).
         seed: ``>= 0``; each policy draws from its own generator seeded from
@@ -611,7 +669,7 @@ def main(argv: list[str] | None = None) -> int:
         nargs="+",
         default=list(POLICIES),
         metavar="POLICY",
-        help=f"any of {', '.join(POLICIES)} (default: all)",
+        help=f"any of {', '.join(ALL_POLICIES)} (default: {' '.join(POLICIES)})",
     )
     parser.add_argument(
         "--n-directions",
