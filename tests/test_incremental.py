@@ -85,7 +85,7 @@ class TestIncremental:
         z, done = random_rollout(2, 400, 3, 2, seed=1, p_jump=0.05)
         expected = exact_rewards(z, done, 5, 10, 1.0, 1.0)
         good = incremental_rewards(z, done, 5, 10, 1.0, 1.0)
-        bad = incremental_rewards(z, done, 5, 10, 1.0, 1.0, refresh_below=-1.0)
+        bad = incremental_rewards(z, done, 5, 10, 1.0, 1.0, rtol=float("inf"))
         torch.testing.assert_close(good, expected, rtol=1e-6, atol=1e-9)
         close = torch.isclose(bad, expected, rtol=1e-4, atol=1e-6)
         assert not close.all()  # without refreshes, cancellation breaks it
@@ -128,7 +128,7 @@ class TestIncremental:
         for width in (50, 400):
             state = inc.init_state(3, width, 40)
             per_env = sum(t.numel() for t in state) / 3
-            assert per_env == width * 40 + 10 * width + 40 + 2
+            assert per_env == width * 40 + 14 * width + 40 + 2
 
     @pytest.mark.slow
     def test_100k_env_steps_with_resets(self):

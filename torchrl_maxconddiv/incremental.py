@@ -63,6 +63,7 @@ class SlidingState(NamedTuple):
         length: ``[N]`` number of transitions held (``<= W``).
         mant: ``[N, 4, W]`` mantissas of the row sums ``A^F, A^C, B^F, B^C``.
         scale: ``[N, 4, W]`` their log scales (sum = ``mant * exp(scale)``).
+        err: ``[N, 4, W]`` a running bound on the rounding error of ``mant``.
     """
 
     window: Tensor
@@ -72,6 +73,7 @@ class SlidingState(NamedTuple):
     length: Tensor
     mant: Tensor
     scale: Tensor
+    err: Tensor
 
 
 def init_state(
@@ -91,6 +93,7 @@ def init_state(
         length=torch.zeros(n_envs, dtype=torch.long, device=device),
         mant=torch.zeros(n_envs, 4, width, dtype=dtype, device=device),
         scale=torch.full((n_envs, 4, width), _floor(dtype), dtype=dtype, device=device),
+        err=torch.zeros(n_envs, 4, width, dtype=dtype, device=device),
     )
 
 
@@ -187,7 +190,7 @@ def step(
     sigma_y: float,
     *,
     step_mask: Tensor | None = None,
-    refresh_below: float = 1e-5,
+    rtol: float = 1e-9,
     inplace: bool = False,
 ) -> tuple[SlidingState, Tensor]:
     """Append ``z`` (``[N, d]``) to every window and return the new CCSD of each.
@@ -198,6 +201,9 @@ def step(
     of ended episodes afterwards with :func:`end_episodes`.
 
     Args:
+        rtol: a row's sums are recomputed exactly once the running bound on
+            their rounding error exceeds ``rtol`` times their value (cancellation
+            when dominant terms leave). ``rtol=inf`` disables it (for tests).
         inplace: write the new transition into ``state.window`` and
             ``state.sqnorm`` in place (saves a copy per step) instead of into
             new tensors.
@@ -205,7 +211,8 @@ def step(
     Returns:
         ``(new_state, reward)``, reward ``[N]`` in the state's dtype.
     """
-    window, anchor, sqnorm, start, length, mant, scale = state
+    window, anchor, sqnorm, start, length, mant, scale, err = state
+    eps = torch.finfo(window.dtype).eps
     n_envs, width, dim = window.shape
     z = z.to(window.dtype)
     if step_mask is None:
@@ -235,7 +242,8 @@ def step(
     log_k, log_kl = _log_kernels(
         window, sqnorm, queries, query_norms, x_dim, sigma, sigma_y
     )
-    self_p = torch.arange(width, device=window.device) == slot_p[:, None]  # [N, W]
+    slots = torch.arange(width, device=window.device)
+    self_p = slots == slot_p[:, None]  # [N, W]
     log_k_p = log_k[:, 2].masked_fill(self_p, 0.0)
     log_kl_p = log_kl[:, 2].masked_fill(self_p, 0.0)
 
@@ -245,22 +253,46 @@ def step(
     sub_on = torch.stack([full, move, full, move], 1)[:, :, None]
     add_log = torch.stack([log_k[:, 1], log_k_p, log_kl[:, 1], log_kl_p], 1)
     add_on = torch.stack([move, active, move, active], 1)[:, :, None]
+    # Error bound: each kernel term carries the expansion's error (relative
+    # ~eps |u|^2 / sigma^2 within the anchored window), each result its rounding.
     zero = mant.new_zeros(())
-    mant = mant - torch.where(sub_on, _exp(sub_log - scale), zero)
+    eps_t = (
+        4 * eps * (1.0 + sqnorm.amax(-1) @ sqnorm.new_tensor([sigma**-2, sigma_y**-2]))
+    )[:, None, None]
+    term = torch.where(sub_on, _exp(sub_log - scale), zero)
+    mant = mant - term
+    err = err + eps_t * term + eps * mant.abs()
     new_scale = torch.where(add_on, torch.maximum(scale, add_log), scale)
-    mant = mant * _exp(scale - new_scale) + torch.where(
-        add_on, _exp(add_log - new_scale), zero
-    )
+    rescale = _exp(scale - new_scale)
+    term = torch.where(add_on, _exp(add_log - new_scale), zero)
+    mant = mant * rescale + term
+    err = err * rescale + eps_t * term + eps * mant
     scale = new_scale
 
-    # Row p: its four sums exactly, from its kernel row; its slot gets z.
+    # Rows p and m: their four sums exactly, from their kernel rows (m's
+    # self-term just moved from C to F, which would cancel most of its C sums).
+    # m's row still sees the old content of slot p: put K(m, p) there.
     length_2 = length_1 + active.long()
     former, current = _membership(start_1, length_2, width)
     valid = former | current
-    m_p, s_p = _exact_sums(log_k_p, log_kl_p, former, current)  # [N, 4]
+    self_m = slots == slot_m[:, None]
+    k_mp = log_k_p.gather(1, slot_m[:, None])
+    kl_mp = log_kl_p.gather(1, slot_m[:, None])
+    log_k_m = torch.where(self_p, k_mp, log_k[:, 1]).masked_fill(self_m, 0.0)
+    log_kl_m = torch.where(self_p, kl_mp, log_kl[:, 1]).masked_fill(self_m, 0.0)
+    m_pm, s_pm = _exact_sums(
+        torch.stack([log_k_p, log_k_m], 1),
+        torch.stack([log_kl_p, log_kl_m], 1),
+        former[:, None],
+        current[:, None],
+    )  # [N, 2, 4]
     at_p = (self_p & active[:, None])[:, None, :]
-    mant = torch.where(at_p, m_p[:, :, None], mant)
-    scale = torch.where(at_p, s_p[:, :, None], scale)
+    at_m = (self_m & move[:, None])[:, None, :]
+    mant = torch.where(at_p, m_pm[:, 0, :, None], mant)
+    scale = torch.where(at_p, s_pm[:, 0, :, None], scale)
+    mant = torch.where(at_m, m_pm[:, 1, :, None], mant)
+    scale = torch.where(at_m, s_pm[:, 1, :, None], scale)
+    err = torch.where(at_p | at_m, 8 * eps * mant, err)
     if not inplace:
         window, sqnorm = window.clone(), sqnorm.clone()
     row_p = slot_p[:, None, None]
@@ -281,27 +313,27 @@ def step(
     scale = torch.where(valid[:, None, :], scale, _floor(scale.dtype))
     has_f, has_c = former.any(-1), current.any(-1)  # [N]: non-empty halves
     need = torch.stack([has_f, has_c, has_f, has_c], 1)[:, :, None] & valid[:, None]
-    stale = ((mant < refresh_below) & need).any(1)  # [N, W]
-    if stale.any():
-        env_idx, row_idx = stale.nonzero(as_tuple=True)
-        rk, rkl = _log_kernels(
-            window[env_idx],
-            sqnorm[env_idx],
-            window[env_idx, row_idx][:, None],
-            sqnorm[env_idx, :, row_idx][:, None],
-            x_dim,
-            sigma,
-            sigma_y,
-        )
-        self_r = torch.arange(width, device=window.device) == row_idx[:, None]
+    stale = ((err > rtol * mant) & need).any(1)  # [N, W]
+    n_stale = int(stale.sum(-1).max())
+    if n_stale:
+        # Up to n_stale rows per env, as queries of one batched kernel product
+        # (envs with fewer repeat a row: recomputing it twice is harmless).
+        rows = torch.sort(stale.long(), dim=-1, descending=True, stable=True).indices
+        rows = rows[:, :n_stale]  # stale rows first, then valid ones
+        queries = window.gather(1, rows[..., None].expand(-1, -1, dim))
+        q_norms = sqnorm.gather(2, rows[:, None].expand(-1, 2, -1)).mT
+        rk, rkl = _log_kernels(window, sqnorm, queries, q_norms, x_dim, sigma, sigma_y)
+        self_r = slots == rows[..., None]  # [N, R, W]
         m_r, s_r = _exact_sums(
-            rk[:, 0].masked_fill(self_r, 0.0),
-            rkl[:, 0].masked_fill(self_r, 0.0),
-            former[env_idx],
-            current[env_idx],
-        )
-        mant[env_idx, :, row_idx] = m_r
-        scale[env_idx, :, row_idx] = s_r
+            rk.masked_fill(self_r, 0.0),
+            rkl.masked_fill(self_r, 0.0),
+            former[:, None],
+            current[:, None],
+        )  # [N, R, 4]
+        index = rows[:, None].expand(-1, 4, -1)
+        mant = mant.scatter(2, index, m_r.mT)
+        scale = scale.scatter(2, index, s_r.mT)
+        err = err.scatter(2, index, 8 * eps * m_r.mT)
 
     # The divergence of each window.
     log_sum = torch.log(mant.clamp_min(torch.finfo(mant.dtype).tiny)) + scale
@@ -313,5 +345,6 @@ def step(
     log_s_f, log_x_fc, log_s_c, log_x_cf = _masked_lse(terms, members).unbind(1)
     reward = (log_s_f - log_x_fc) + (log_s_c - log_x_cf)
     reward = torch.where(active & (length_2 >= 2), reward, torch.zeros_like(reward))
-    new_state = SlidingState(window, anchor, sqnorm, start_1, length_2, mant, scale)
+    mant_state = (mant, scale, torch.where(valid[:, None, :], err, zero))
+    new_state = SlidingState(window, anchor, sqnorm, start_1, length_2, *mant_state)
     return new_state, reward

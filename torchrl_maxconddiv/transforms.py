@@ -326,6 +326,7 @@ class MaxCondDivTransform(Transform):
             "length": "_window_len",
             "mant": "_row_mant",
             "scale": "_row_scale",
+            "err": "_row_err",
         }[field]
         for field in inc.SlidingState._fields
     )
