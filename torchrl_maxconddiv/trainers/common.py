@@ -22,10 +22,11 @@ sub-envs instead of one per sub-env (2.2x faster on MountainCar with 4 envs).
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import csv
 import dataclasses
+import functools
+import importlib.util
 import json
 import math
 import os
@@ -33,7 +34,7 @@ import random
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -105,6 +106,7 @@ class ConfigError(ValueError):
     def __init__(self, field: str, message: str) -> None:
         super().__init__(f"{field}: {message}")
         self.field = field
+        self.reason = message
 
 
 # ------------------------------------------------------------------- the config
@@ -246,8 +248,6 @@ def check_config(config: RunConfig) -> None:
 
 
 def _installed(module: str) -> bool:
-    import importlib.util
-
     return importlib.util.find_spec(module) is not None
 
 
@@ -273,13 +273,15 @@ class ResumableEnv(TransformedEnv):
         **kwargs: passed to ``make_env``.
 
     Examples:
-        >>> env = ResumableEnv("maze", seed=0, maxconddiv=False)
-        >>> _ = env.rollout(3)
+        >>> env = ResumableEnv("mountaincar", seed=0, maxconddiv=False)
+        >>> td = env.reset()
+        >>> td["action"] = torch.tensor([0, 0, 1])  # push right
         >>> state = env.get_exact_state()
-        >>> after = env.rollout(5, break_when_any_done=False)["next", "observation"]
-        >>> env.set_exact_state([state])
-        >>> again = env.rollout(5, break_when_any_done=False, auto_reset=False,
-        ...                     tensordict=env.reset())  # doctest: +SKIP
+        >>> first = env.step(td.clone())["next", "observation"]
+        >>> _ = [env.step(td.clone()) for _ in range(10)]  # move on
+        >>> env.set_exact_state([state])  # back to where it was
+        >>> bool((env.step(td.clone())["next", "observation"] == first).all())
+        True
     """
 
     def __init__(self, name: str, index: int = 0, **kwargs: Any) -> None:
@@ -304,8 +306,7 @@ class ResumableEnv(TransformedEnv):
         state = states[self.index]
         if state["index"] != self.index:
             raise RuntimeError(
-                f"sub-env {self.index} was given the state of sub-env "
-                f"{state['index']}."
+                f"sub-env {self.index} was given the state of sub-env {state['index']}."
             )
         load_gym_env_state(self.gym_env, state["gym"])
         self.base_env.transform.load_state_dict(state["transforms"])
@@ -412,7 +413,7 @@ def make_train_env(config: RunConfig) -> TransformedEnv:
     """
     sigma, tau = config.ccsd()
     kwargs = {"seed": None, "rounding": False, "maxconddiv": False}
-    factory = _partial(ResumableEnv, config.env, **kwargs)
+    factory = functools.partial(ResumableEnv, config.env, **kwargs)
     per_env = [{"index": i} for i in range(config.num_envs)]
     if config.env_backend == "parallel":
         batched = ParallelEnv(config.num_envs, factory, create_env_kwargs=per_env)
@@ -448,7 +449,9 @@ def make_eval_env(config: RunConfig, seed: int) -> TransformedEnv:
     """
     base = make_env(config.env, seed=None, rounding=config.rounding, maxconddiv=False)
     norm = _observation_norm(base)
-    env = TransformedEnv(base, Compose(norm) if norm is not None else Compose())
+    env = TransformedEnv(
+        base, Compose(norm) if norm is not None else Compose(), auto_unwrap=True
+    )
     env.set_seed(seed)
     return env
 
@@ -465,12 +468,6 @@ def random_policy(env: EnvBase) -> RandomPolicy:
     if not isinstance(spec, (Bounded, OneHot)):
         raise TypeError(f"random actions need a bounded or one-hot spec, got {spec}.")
     return RandomPolicy(spec)
-
-
-def _partial(fn: Callable, *args: Any, **kwargs: Any) -> Callable:
-    import functools
-
-    return functools.partial(fn, *args, **kwargs)
 
 
 # ------------------------------------------------------------- RNG and resume
@@ -503,20 +500,25 @@ def snapshot_collector(collector: Any, env: EnvBase) -> dict[str, Any]:
     ``collector.state_dict()`` (frames, iterations, the outer transforms: the
     MaxCondDiv windows), the carried tensordict of the next step (observations,
     episode sums and step counts: TorchRL does not save it), and each sub-env's
-    :meth:`ResumableEnv.get_exact_state`.
+    :meth:`ResumableEnv.get_exact_state`. At the end of training the collector
+    has closed the env: only the collector's counters are kept then.
     """
+    closed = env.is_closed
     return {
         "collector": copy.deepcopy(collector.state_dict()),
-        "carrier": collector._carrier.clone(),
-        "sub_envs": env.get_exact_state(),
+        "carrier": None if closed else collector._carrier.clone(),
+        "sub_envs": None if closed else env.get_exact_state(),
     }
 
 
 def restore_collector(collector: Any, env: EnvBase, state: Mapping[str, Any]) -> None:
     """Puts back :func:`snapshot_collector` into a collector built the same way."""
-    collector.load_state_dict(state["collector"])
-    env.set_exact_state(state["sub_envs"])
-    collector._carrier = state["carrier"].clone()
+    saved = state["collector"]
+    # A random policy has no weights: nothing to load (strict would ask for them).
+    collector.load_state_dict(saved, strict="policy_state_dict" in saved)
+    if state["sub_envs"] is not None:
+        env.set_exact_state(state["sub_envs"])
+        collector._carrier = state["carrier"].clone()
 
 
 # -------------------------------------------------------------- the run folder
@@ -563,8 +565,8 @@ class RunFolder:
         return json.loads((self.path / self.CONFIG).read_text())
 
     # ---------------------------------------------------------------- opening
-    def create(self, config: RunConfig) -> None:
-        """Starts a new run here; raises ``FileExistsError`` / ``OSError``."""
+    def check_new(self) -> None:
+        """Raises unless a new run can start here (``FileExistsError``, ``OSError``)."""
         if self.path.exists() and not self.path.is_dir():
             raise FileExistsError(f"{self.path} exists and is not a folder.")
         if self.is_finished():
@@ -577,6 +579,10 @@ class RunFolder:
         if self.path.is_dir() and any(self.path.iterdir()):
             raise FileExistsError(f"{self.path} is not empty and holds no run.")
         self.check_writable()
+
+    def create(self, config: RunConfig) -> None:
+        """Starts a new run here (:meth:`check_new`, then ``config.json``)."""
+        self.check_new()
         for folder in (self.checkpoints, self.logs, self.figures):
             folder.mkdir(parents=True, exist_ok=True)
         write_json(self.path / self.CONFIG, config.to_dict())
@@ -756,7 +762,9 @@ class TrainStats:
 
     def _cells(self, states: torch.Tensor) -> np.ndarray:
         states = states.reshape(-1, states.shape[-1]).double().numpy()
-        return np.ravel_multi_index(tuple(cell_indices(states, self.grid).T), self.grid.bins)
+        return np.ravel_multi_index(
+            tuple(cell_indices(states, self.grid).T), self.grid.bins
+        )
 
     def log_batch(
         self,
@@ -852,7 +860,7 @@ def evaluate_policy(
     *,
     seed: int | None = None,
 ) -> tuple[dict[str, Any], list[np.ndarray]]:
-    """Runs ``policy`` (``None``: uniform random actions) ``steps`` steps, ignoring done.
+    """Runs ``policy`` (``None``: random actions) ``steps`` steps, ignoring done.
 
     On a fresh :func:`make_eval_env` seeded ``config.seed + 10_000`` (or
     ``seed``), under a forked torch RNG (training's generators are left as
@@ -864,7 +872,10 @@ def evaluate_policy(
     if policy is None:
         policy = random_policy(env)
     try:
-        with torch.no_grad(), set_exploration_type(_EXPLORATION[config.eval_exploration]):
+        with (
+            torch.no_grad(),
+            set_exploration_type(_EXPLORATION[config.eval_exploration]),
+        ):
             episodes = rollout_episodes(env, steps, policy, seed=seed)
     finally:
         env.close()
@@ -910,8 +921,7 @@ def finish_run(
     start = time.perf_counter()
     metrics, episodes = evaluate_policy(config, policy, config.eval_steps)
     eval_seconds = time.perf_counter() - start
-    with contextlib.suppress(Exception):
-        logger.flush()
+    logger.flush()
     plot_states(config.env, episodes, run.figures / "states.png")
     if config.logger == "csv":
         plot_learning_curves(run, run.figures / "learning_curves.png")

@@ -34,6 +34,7 @@ from tensordict.nn import TensorDictSequential
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import EnvBase
 from torchrl.modules import MLP, EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, SoftUpdate
 
@@ -64,7 +65,7 @@ from torchrl_maxconddiv.trainers.common import (
     snapshot_collector,
 )
 
-__all__ = ["DQNConfig", "train_dqn"]
+__all__ = ["DQNConfig", "check_dqn_config", "make_dqn_policy", "train_dqn"]
 
 _ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
 
@@ -189,6 +190,32 @@ def train_dqn(
         torch.set_num_threads(threads)
 
 
+def make_dqn_policy(
+    config: DQNConfig, env: EnvBase
+) -> tuple[QValueActor, EGreedyModule, TensorDictSequential]:
+    """The Q-network actor, its epsilon-greedy module, and both as the policy.
+
+    The Q-network is an MLP from the observation (``policy_in_key(env)``) to one
+    value per action; the actor writes the greedy one-hot ``"action"``.
+    """
+    in_key = policy_in_key(env)
+    action_spec = env.action_spec_unbatched
+    q_net = MLP(
+        in_features=env.observation_spec[in_key].shape[-1],
+        out_features=action_spec.shape[-1],
+        num_cells=list(config.hidden),
+        activation_class=_ACTIVATIONS[config.activation],
+    )
+    actor = QValueActor(q_net, in_keys=[in_key], spec=action_spec)
+    egreedy = EGreedyModule(
+        action_spec,
+        eps_init=config.eps_init,
+        eps_end=config.eps_end,
+        annealing_num_steps=config.eps_decay_frames,
+    )
+    return actor, egreedy, TensorDictSequential(actor, egreedy)
+
+
 def _train(config, run, checkpoint, stop_after_batches):
     seed_everything(config.seed)
     frames_per_batch = batch_frames(config.frames_per_batch, config)
@@ -198,20 +225,7 @@ def _train(config, run, checkpoint, stop_after_batches):
     action_spec = env.action_spec_unbatched
 
     # The Q-network and the epsilon-greedy policy.
-    q_net = MLP(
-        in_features=env.observation_spec[policy_in_key(env)].shape[-1],
-        out_features=action_spec.shape[-1],
-        num_cells=list(config.hidden),
-        activation_class=_ACTIVATIONS[config.activation],
-    )
-    actor = QValueActor(q_net, in_keys=[policy_in_key(env)], spec=action_spec)
-    egreedy = EGreedyModule(
-        action_spec,
-        eps_init=config.eps_init,
-        eps_end=config.eps_end,
-        annealing_num_steps=config.eps_decay_frames,
-    )
-    policy = TensorDictSequential(actor, egreedy)
+    actor, egreedy, policy = make_dqn_policy(config, env)
 
     # The loss (TD(0) with a target network), the target updater, the optimiser.
     loss_module = DQNLoss(
@@ -233,6 +247,7 @@ def _train(config, run, checkpoint, stop_after_batches):
         policy,
         frames_per_batch=frames_per_batch,
         total_frames=config.frames,
+        auto_register_policy_transforms=False,
         init_random_frames=config.init_random_frames,
     )
     logger = make_logger(config, run)

@@ -18,6 +18,16 @@ from torchrl_maxconddiv.evaluation import EVAL_GRIDS
 
 __all__ = ["plot_learning_curves", "plot_states"]
 
+#: Axis labels of the evaluation grids' dimensions (``EVAL_GRIDS``).
+_AXES = {
+    "mountaincar": ("position x", "velocity"),
+    "maze": ("row", "column"),
+    "open_grid": ("row", "column"),
+    "hopper": ("root x", "root x velocity"),
+    "halfcheetah": ("root x", "root x velocity"),
+    "ant": ("torso x", "torso y"),
+}
+
 
 def _pyplot():
     import matplotlib
@@ -28,36 +38,50 @@ def _pyplot():
     return plt
 
 
-def plot_learning_curves(run, path: str | os.PathLike) -> Path:
-    """Draws ``path`` (PNG) from ``run``'s CSV logs (a :class:`RunFolder`).
+def plot_learning_curves(runs, path: str | os.PathLike) -> Path:
+    """Draws ``path`` (PNG) from the CSV logs of one run folder or several.
 
-    Left: ``train/visited_cells`` and ``checkpoint/visited_cells`` against
-    frames. Right: ``episode/intrinsic_return`` (the mean cumulative intrinsic
-    reward of the episodes that ended in each batch) against frames.
+    ``runs``: a :class:`~torchrl_maxconddiv.trainers.common.RunFolder` or a
+    list of them (e.g. a MaxCondDiv run and its random baseline), one colour
+    each. Left: ``train/visited_cells`` (line) and ``checkpoint/visited_cells``
+    (dots) against frames. Right: ``episode/intrinsic_return``, the mean
+    cumulative intrinsic reward of the episodes that ended in each batch.
     """
-    from torchrl_maxconddiv.trainers.common import read_scalars
+    from torchrl_maxconddiv.trainers.common import RunFolder, read_scalars
 
-    scalars = read_scalars(run)
-    if not scalars:
-        raise FileNotFoundError(f"{run.path} has no CSV logs (logs/run/scalars).")
+    runs = [runs] if isinstance(runs, RunFolder) else list(runs)
     plt = _pyplot()
     fig, (left, right) = plt.subplots(1, 2, figsize=(10, 3.6))
-    for name, label, style in (
-        ("train/visited_cells", "training data (cumulative)", "-"),
-        ("checkpoint/visited_cells", "policy at checkpoint", "o-"),
-    ):
-        if name in scalars:
-            steps, values = scalars[name]
-            left.plot(steps, values, style, label=label)
+    for k, run in enumerate(runs):
+        scalars = read_scalars(run)
+        if not scalars:
+            plt.close(fig)
+            raise FileNotFoundError(f"{run.path} has no CSV logs (logs/run/scalars).")
+        colour = f"C{k}"
+        name = run.path.name
+        if "train/visited_cells" in scalars:
+            steps, values = scalars["train/visited_cells"]
+            left.plot(steps, values, "-", color=colour, label=f"{name}: training data")
+        if "checkpoint/visited_cells" in scalars:
+            steps, values = scalars["checkpoint/visited_cells"]
+            left.plot(
+                steps,
+                values,
+                "o--",
+                color=colour,
+                label=f"{name}: policy at checkpoint",
+            )
+        if "episode/intrinsic_return" in scalars:
+            steps, values = scalars["episode/intrinsic_return"]
+            right.plot(steps, values, ".-", color=colour, markersize=3, label=name)
     left.set_xlabel("frames")
     left.set_ylabel("visited cells")
-    left.legend(loc="lower right")
-    if "episode/intrinsic_return" in scalars:
-        steps, values = scalars["episode/intrinsic_return"]
-        right.plot(steps, values, ".-", markersize=3)
+    if left.get_legend_handles_labels()[0]:
+        left.legend(loc="best", fontsize="small")
     right.set_xlabel("frames")
     right.set_ylabel("intrinsic return per episode")
-    fig.suptitle(run.path.name)
+    if len(runs) > 1 and right.get_legend_handles_labels()[0]:
+        right.legend(loc="best", fontsize="small")
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -84,8 +108,9 @@ def plot_states(
         )
         image = ax.pcolormesh(xe, ye, np.log1p(counts).T, cmap="viridis")
         fig.colorbar(image, ax=ax, label="log(1 + visits)")
-        ax.set_xlabel(f"state[{i}]")
-        ax.set_ylabel(f"state[{j}]")
+        xlabel, ylabel = _AXES.get(env_name, (f"state[{i}]", f"state[{j}]"))
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
     else:  # pragma: no cover - every default grid is 2-D
         ax.hist(states[:, grid.dims[0]], bins=grid.bins[0])
     ax.set_title(f"{env_name}: {len(states)} evaluation states")

@@ -117,6 +117,7 @@ def _train(config, run, checkpoint, stop_after_batches):
         policy,
         frames_per_batch=batch_frames(config.frames_per_batch, config),
         total_frames=config.frames,
+        auto_register_policy_transforms=False,
     )
     logger = make_logger(config, run)
     stats = TrainStats(config.env)
