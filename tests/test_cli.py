@@ -1,0 +1,219 @@
+"""The ``maxconddiv`` command line."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from torchrl_maxconddiv.cli import main
+from torchrl_maxconddiv.trainers import RunFolder
+
+# A tiny MountainCar run: 200 frames, 2 envs, a 100-step evaluation.
+TINY = [
+    "--env",
+    "mountaincar",
+    "--frames",
+    "200",
+    "--envs",
+    "2",
+    "--eval-steps",
+    "100",
+    "--set",
+    "init_random_frames=100",
+    "--set",
+    "checkpoint_eval_steps=0",
+    "--set",
+    "hidden=8",
+    "--quiet",
+]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("cli") / "run"
+    assert main(["train", *TINY, "--out", str(out)]) == 0
+    return out
+
+
+def one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+@pytest.mark.parametrize(
+    "command", [[], ["train"], ["evaluate"], ["plot"], ["thought-experiment"]]
+)
+def test_help(command, capsys):
+    assert main([*command, "--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage:")
+    if command == ["train"]:
+        for option in ("--env", "--method", "--frames", "--envs", "--seed", "--out"):
+            assert option in out
+        assert "--resume" in out
+
+
+class TestErrors:
+    @pytest.mark.parametrize(
+        ("argv", "named"),
+        [
+            (["train", "--env", "pong"], "--env"),
+            (["train", "--method", "maxent"], "--method"),
+            (["train", "--frames", "0"], "--frames"),
+            (["train", "--frames", "-5"], "--frames"),
+            (["train", "--frames", "many"], "--frames"),
+            (["train", "--envs", "0"], "--envs"),
+            (["train", "--seed", "-1"], "--seed"),
+            (["train", "--set", "lr"], "--set"),
+            (["train", "--set", "nope=1"], "--set"),
+            (["train", "--set", "lr=fast"], "--set lr"),
+            (["train", "--set", "gamma=1.5"], "--set gamma"),
+            (["train", "--set", "frames=3"], "--set"),
+            (["train", "--env", "hopper", "--set", "hidden=0"], "--set hidden"),
+            (["nonsense"], "COMMAND"),
+            (["plot"], "RUN"),
+        ],
+    )
+    def test_bad_argument_exits_2_naming_it(self, argv, named, capsys, tmp_path):
+        code = main(
+            [*argv, "--out", str(tmp_path / "x")] if argv[0] == "train" else argv
+        )
+        assert code == 2
+        line = one_error_line(capsys)
+        assert "error" in line and named in line, line
+        assert not (tmp_path / "x").exists()
+
+    def test_unwritable_out(self, tmp_path, capsys):
+        blocker = tmp_path / "file"
+        blocker.write_text("not a folder")
+        assert main(["train", *TINY, "--out", str(blocker / "run")]) == 2
+        line = one_error_line(capsys)
+        assert "--out" in line and "not writable" in line
+
+    def test_out_is_a_file(self, tmp_path, capsys):
+        blocker = tmp_path / "file"
+        blocker.write_text("not a folder")
+        assert main(["train", *TINY, "--out", str(blocker)]) == 2
+        assert "--out" in one_error_line(capsys)
+
+    def test_resume_without_checkpoint(self, tmp_path, capsys):
+        assert main(["train", "--out", str(tmp_path / "none"), "--resume"]) == 2
+        line = one_error_line(capsys)
+        assert "--resume" in line and "no run to resume" in line
+        (tmp_path / "half").mkdir()
+        (tmp_path / "half" / "config.json").write_text(
+            json.dumps(
+                {"algorithm": "dqn", "method": "maxconddiv", "config": {"frames": 10}}
+            )
+        )
+        assert main(["train", "--out", str(tmp_path / "half"), "--resume"]) == 2
+        assert "no checkpoint" in one_error_line(capsys)
+
+    def test_finished_run_is_not_overwritten(self, tiny_run, capsys):
+        metrics = (tiny_run / "metrics.json").read_text()
+        assert main(["train", *TINY, "--out", str(tiny_run)]) == 2
+        assert "finished" in one_error_line(capsys)
+        assert main(["train", "--out", str(tiny_run), "--resume"]) == 2
+        assert "finished" in one_error_line(capsys)
+        assert (tiny_run / "metrics.json").read_text() == metrics
+
+    def test_non_empty_folder(self, tmp_path, capsys):
+        (tmp_path / "notes.txt").write_text("mine")
+        assert main(["train", *TINY, "--out", str(tmp_path)]) == 2
+        assert "not empty" in one_error_line(capsys)
+
+    def test_evaluate_errors(self, tmp_path, tiny_run, capsys):
+        assert main(["evaluate", str(tmp_path)]) == 2
+        assert "RUN" in one_error_line(capsys)
+        missing = tmp_path / "nope.pt"
+        assert main(["evaluate", str(tiny_run), "--checkpoint", str(missing)]) == 2
+        assert "--checkpoint" in one_error_line(capsys)
+        assert main(["evaluate", str(tiny_run), "--eval-steps", "0"]) == 2
+        assert "--eval-steps" in one_error_line(capsys)
+
+
+class TestTrain:
+    def test_tiny_train_writes_the_run_folder(self, tiny_run, capsys):
+        config = json.loads((tiny_run / "config.json").read_text())
+        assert config["algorithm"] == "dqn" and config["method"] == "maxconddiv"
+        assert config["config"]["frames"] == 200 and config["config"]["hidden"] == [8]
+        assert config["resolved"]["tau"] == 200  # the paper's 2 tau = 400
+        metrics = json.loads((tiny_run / "metrics.json").read_text())
+        for key in ("visited_cells", "visited_pct", "entropy", "flag_rate"):
+            assert key in metrics
+        assert metrics["frames"] == 200 and metrics["eval_steps"] == 100
+        assert (tiny_run / "figures" / "states.png").is_file()
+        assert RunFolder(tiny_run).latest_checkpoint() is not None
+
+    def test_random_and_default_out(self, tmp_path, monkeypatch, capsys):
+        monkeypatch.chdir(tmp_path)
+        argv = ["train", *TINY[:8], "--quiet", "--method", "random", "--seed", "3"]
+        assert main(argv) == 0
+        out = tmp_path / "runs" / "mountaincar-random-seed3"
+        metrics = json.loads((out / "metrics.json").read_text())
+        assert metrics["method"] == "random" and metrics["seed"] == 3
+        printed = capsys.readouterr().out
+        assert "visited_cells" in printed and "frames/s" in printed
+
+    def test_resume_with_other_options_is_refused(self, tmp_path, capsys):
+        out = tmp_path / "run"
+        (out / "checkpoints").mkdir(parents=True)
+        (out / "config.json").write_text(
+            json.dumps(
+                {
+                    "algorithm": "dqn",
+                    "method": "maxconddiv",
+                    "config": {"env": "mountaincar", "frames": 200},
+                }
+            )
+        )
+        assert main(["train", "--out", str(out), "--resume", "--frames", "400"]) == 2
+        line = one_error_line(capsys)
+        assert "--frames" in line and "differs" in line
+
+    def test_killed_run_resumes_from_the_command_line(self, tmp_path, capsys):
+        from torchrl_maxconddiv.trainers import config_from_dict, train
+
+        out, ref = tmp_path / "run", tmp_path / "ref"
+        argv = ["train", *TINY, "--frames", "400", "--checkpoint-every", "200"]
+        assert main([*argv, "--out", str(ref)]) == 0  # uninterrupted
+        config = config_from_dict(json.loads((ref / "config.json").read_text()))
+        assert train(config, out, stop_after_batches=3) is None  # "killed"
+        assert main([*argv, "--out", str(out)]) == 2  # without --resume
+        assert "unfinished" in one_error_line(capsys)
+        assert main(["train", "--out", str(out), "--resume", "--quiet"]) == 0
+        expected = json.loads((ref / "metrics.json").read_text())
+        got = json.loads((out / "metrics.json").read_text())
+        assert got["visited_cells"] == expected["visited_cells"]
+        assert got["entropy"] == expected["entropy"]
+
+
+class TestEvaluateAndPlot:
+    def test_evaluate(self, tiny_run, tmp_path, capsys):
+        out = tmp_path / "eval"
+        argv = ["evaluate", str(tiny_run), "--eval-steps", "50", "--seed", "5"]
+        assert main([*argv, "--out", str(out)]) == 0
+        metrics = json.loads((out / "metrics.json").read_text())
+        assert metrics["eval_steps"] == 50 and metrics["seed"] == 5
+        assert {"visited_cells", "visited_pct", "entropy"} <= metrics.keys()
+        assert (out / "states.png").is_file()
+        assert main([*argv, "--exploration", "deterministic"]) == 0
+        assert (tiny_run / "evaluations" / "seed5-steps50" / "metrics.json").is_file()
+
+    def test_plot_one_and_two_runs(self, tiny_run, tmp_path, capsys):
+        assert main(["plot", str(tiny_run), "--out", str(tmp_path)]) == 0
+        assert (tmp_path / "learning_curves.png").stat().st_size > 0
+        assert main(["plot", str(tiny_run), str(tiny_run), "--out", str(tmp_path)]) == 0
+        assert (tmp_path / "comparison.png").stat().st_size > 0
+        assert main(["plot", str(tmp_path)]) == 2
+        assert "no CSV logs" in one_error_line(capsys)
+
+
+def test_thought_experiment_is_delegated(tmp_path, capsys):
+    out = tmp_path / "te"
+    argv = ["thought-experiment", "--trials", "2", "--steps", "5", "--out", str(out)]
+    assert main([*argv, "--policies", "random"]) == 0
+    assert (out / "metrics.json").is_file()

@@ -1,0 +1,520 @@
+"""The ``maxconddiv`` command line: train, evaluate, thought-experiment, plot.
+
+``maxconddiv train --env mountaincar`` trains the paper's agent on MaxCondDiv's
+reward (DQN for MountainCar and the maze, PPO for MuJoCo) into a run folder;
+``--method random`` runs the random baseline with the same budget and
+evaluation. ``maxconddiv <command> --help`` lists each command's options, and
+``docs/training.md`` describes the run folder.
+
+Bad arguments exit with code 2 and one line on stderr naming the argument.
+
+Examples:
+    >>> main(["train", "--frames", "0"])  # one line on stderr names --frames
+    2
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import types
+import typing
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin, get_type_hints
+
+from torchrl_maxconddiv.envs import ENV_NAMES
+from torchrl_maxconddiv.trainers import (
+    METHODS,
+    ConfigError,
+    RunConfig,
+    RunFolder,
+    check,
+    config_class,
+    config_from_dict,
+    default_config,
+    evaluate_run,
+    train,
+)
+from torchrl_maxconddiv.trainers.common import LOGGERS, write_json
+
+__all__ = ["main"]
+
+PROG = "maxconddiv"
+
+
+class UsageError(Exception):
+    """A bad command line; its message is the one line printed."""
+
+
+class _Parser(argparse.ArgumentParser):
+    # One line on stderr and exit code 2 (argparse prints the usage too).
+    def error(self, message: str) -> typing.NoReturn:
+        raise UsageError(f"{self.prog}: error: {message}")
+
+
+def _int_at_least(low: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"must be an integer, got {text!r}"
+            ) from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {low}"
+    return parse
+
+
+# Command-line name of each config field that has its own option.
+_OPTIONS = {
+    "env": "--env",
+    "frames": "--frames",
+    "num_envs": "--envs",
+    "env_backend": "--backend",
+    "seed": "--seed",
+    "eval_steps": "--eval-steps",
+    "checkpoint_every": "--checkpoint-every",
+    "logger": "--logger",
+    "progress_every": "--quiet",
+}
+
+
+def _parser() -> _Parser:
+    parser = _Parser(
+        prog=PROG,
+        description="MaxCondDiv reward-free exploration with TorchRL: train agents "
+        "on the intrinsic reward, evaluate and plot them, run the thought experiment.",
+    )
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    train_p = commands.add_parser(
+        "train",
+        help="train an agent (or the random baseline) into a run folder",
+        description="Train on MaxCondDiv's reward alone (DQN for maze, open_grid, "
+        "mountaincar; PPO for hopper, halfcheetah, ant) or run the random "
+        "baseline with the same budget, then evaluate the policy for "
+        "--eval-steps steps. The run folder gets config.json, checkpoints/, "
+        "logs/ (CSV), figures/ and, last, metrics.json.",
+    )
+    train_p.add_argument(
+        "--env",
+        choices=ENV_NAMES,
+        default=None,
+        help="environment (default: mountaincar)",
+    )
+    train_p.add_argument(
+        "--method",
+        choices=METHODS,
+        default=None,
+        help="maxconddiv (train on the intrinsic reward) or random (uniform "
+        "actions); default maxconddiv",
+    )
+    train_p.add_argument(
+        "--frames",
+        type=_int_at_least(1),
+        default=None,
+        metavar="N",
+        help="env steps to collect, all envs together (default 20000)",
+    )
+    train_p.add_argument(
+        "--envs",
+        type=_int_at_least(1),
+        default=None,
+        metavar="K",
+        help="envs stepped together (default 4)",
+    )
+    train_p.add_argument(
+        "--backend",
+        choices=("serial", "parallel"),
+        default=None,
+        help="SerialEnv (default; faster on few cores) or ParallelEnv",
+    )
+    train_p.add_argument(
+        "--seed",
+        type=_int_at_least(0),
+        default=None,
+        metavar="S",
+        help="seed (default 0)",
+    )
+    train_p.add_argument(
+        "--eval-steps",
+        type=_int_at_least(1),
+        default=None,
+        metavar="N",
+        help="steps of the final evaluation (default 10000)",
+    )
+    train_p.add_argument(
+        "--checkpoint-every",
+        type=_int_at_least(1),
+        default=None,
+        metavar="N",
+        help="frames between checkpoints (default 5000)",
+    )
+    train_p.add_argument(
+        "--logger",
+        choices=LOGGERS,
+        default=None,
+        help="csv (default), tensorboard, wandb",
+    )
+    train_p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any other config field, e.g. --set lr=3e-4 --set hidden=32,32 "
+        "(see docs/training.md)",
+    )
+    train_p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="run folder (default runs/<env>-<method>-seed<S>)",
+    )
+    train_p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the unfinished run in --out from its last checkpoint",
+    )
+    train_p.add_argument(
+        "--quiet", action="store_true", default=None, help="no progress output"
+    )
+
+    eval_p = commands.add_parser(
+        "evaluate",
+        help="evaluate a run's policy again",
+        description="Run a trained policy (default: the run's latest checkpoint) "
+        "for --eval-steps steps, ignoring done, and write metrics.json and "
+        "states.png into --out.",
+    )
+    eval_p.add_argument("run", type=Path, metavar="RUN", help="a run folder")
+    eval_p.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="a file of RUN/checkpoints/ (default: the latest)",
+    )
+    eval_p.add_argument(
+        "--eval-steps",
+        type=_int_at_least(1),
+        default=None,
+        metavar="N",
+        help="steps (default: the run's eval_steps)",
+    )
+    eval_p.add_argument(
+        "--seed",
+        type=_int_at_least(0),
+        default=None,
+        metavar="S",
+        help="seed of the evaluation env and actions (default: the run's seed "
+        "+ 10000, as in training)",
+    )
+    eval_p.add_argument(
+        "--exploration",
+        choices=("random", "deterministic"),
+        default=None,
+        help="sample actions as in training, or act greedily (default: the run's)",
+    )
+    eval_p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="output folder (default RUN/evaluations/seed<S>-steps<N>)",
+    )
+
+    commands.add_parser(
+        "thought-experiment",
+        help="the paper's thought experiment (Section 4.1); see its --help",
+        add_help=False,
+    )
+
+    plot_p = commands.add_parser(
+        "plot",
+        help="learning curves of one or several runs",
+        description="Visited cells over training (training data and each "
+        "checkpoint's policy) and the intrinsic return per episode, from the "
+        "runs' CSV logs; several runs are overlaid (e.g. maxconddiv and random).",
+    )
+    plot_p.add_argument("runs", type=Path, nargs="+", metavar="RUN", help="run folders")
+    plot_p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="output folder (default: the first RUN's figures/)",
+    )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Runs the command line; returns the exit code (2 for bad arguments)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "thought-experiment":
+        from torchrl_maxconddiv.experiments import thought_experiment
+
+        return thought_experiment.main(argv[1:])
+    parser = _parser()
+    try:
+        args = parser.parse_args(argv)
+        command = {"train": _train, "evaluate": _evaluate, "plot": _plot}[args.command]
+        return command(args)
+    except SystemExit as exc:  # --help
+        return int(exc.code or 0)
+    except UsageError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+
+
+# ----------------------------------------------------------------------- train
+def _fail(command: str, message: str) -> typing.NoReturn:
+    raise UsageError(f"{PROG} {command}: error: {message}")
+
+
+def _parse_value(cls: type, field: str, text: str) -> Any:
+    """``text`` as a value of the config field ``field`` (by its type hint)."""
+    hint = get_type_hints(cls)[field]
+    options = [a for a in get_args(hint)] if _is_union(hint) else [hint]
+    if type(None) in options:
+        if text.lower() in ("none", "null"):
+            return None
+        options.remove(type(None))
+    kind = options[0]
+    if get_origin(kind) is Literal:
+        if text not in get_args(kind):
+            raise ValueError(f"must be one of {', '.join(get_args(kind))}")
+        return text
+    if get_origin(kind) is tuple:
+        try:
+            return tuple(int(part) for part in text.split(",") if part.strip())
+        except ValueError:
+            raise ValueError("must be integers separated by commas") from None
+    if kind is bool:
+        if text.lower() not in ("true", "false", "1", "0"):
+            raise ValueError("must be true or false")
+        return text.lower() in ("true", "1")
+    try:
+        return kind(text)
+    except ValueError:
+        raise ValueError(f"must be of type {kind.__name__}") from None
+
+
+def _is_union(hint: Any) -> bool:
+    return get_origin(hint) in (typing.Union, types.UnionType)
+
+
+def _explicit(args: argparse.Namespace) -> dict[str, Any]:
+    """The config fields given on the command line (its own options only)."""
+    values = {
+        "env": args.env,
+        "frames": args.frames,
+        "num_envs": args.envs,
+        "env_backend": args.backend,
+        "seed": args.seed,
+        "eval_steps": args.eval_steps,
+        "checkpoint_every": args.checkpoint_every,
+        "logger": args.logger,
+        "progress_every": 0 if args.quiet else None,
+    }
+    return {k: v for k, v in values.items() if v is not None}
+
+
+def _overrides(cls: type, pairs: list[str]) -> dict[str, Any]:
+    names = {f.name for f in dataclasses.fields(cls)}
+    out = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        key = key.strip()
+        if not sep:
+            _fail("train", f"argument --set: expected KEY=VALUE, got {pair!r}")
+        if key not in names:
+            _fail(
+                "train",
+                f"argument --set: {key!r} is not an option of {cls.__name__} "
+                f"(options: {', '.join(sorted(names))})",
+            )
+        if key in _OPTIONS:
+            _fail("train", f"argument --set: use {_OPTIONS[key]} for {key!r}")
+        try:
+            out[key] = _parse_value(cls, key, text.strip())
+        except ValueError as exc:
+            _fail("train", f"argument --set {key}: {exc}, got {text!r}")
+    return out
+
+
+def _option_name(field: str) -> str:
+    return _OPTIONS.get(field, f"--set {field}")
+
+
+def _train(args: argparse.Namespace) -> int:
+    explicit = _explicit(args)
+    method = args.method or "maxconddiv"
+    env = explicit.get("env", "mountaincar")
+    out = args.out
+    if out is None:
+        out = Path("runs") / f"{env}-{method}-seed{explicit.get('seed', 0)}"
+    folder = RunFolder(out)
+    if args.resume:
+        saved = _saved_config(folder)
+        options = {**explicit, **_overrides(type(saved), args.set)}
+        config = _same_config(saved, args.method, options, out)
+    else:
+        options = {**explicit, **_overrides(config_class(env, method), args.set)}
+        options.pop("env", None)
+        config = default_config(env, method, **options)
+    try:
+        check(config)
+    except ConfigError as exc:
+        _fail("train", f"argument {_option_name(exc.field)}: {exc.reason}")
+    try:
+        if args.resume:
+            folder.open_for_resume()
+        else:
+            folder.check_new()
+    except (FileExistsError, FileNotFoundError) as exc:
+        _fail("train", f"argument {'--resume' if args.resume else '--out'}: {exc}")
+    except OSError as exc:
+        _fail("train", f"argument --out: {exc}")
+    try:
+        metrics = train(config, out, resume=args.resume)
+    except KeyboardInterrupt:
+        print(
+            f"{PROG} train: interrupted; continue with: {PROG} train --out {out} "
+            "--resume",
+            file=sys.stderr,
+        )
+        return 130
+    _print_metrics(metrics, folder.path / RunFolder.METRICS)
+    return 0
+
+
+def _saved_config(folder: RunFolder) -> RunConfig:
+    if not (folder.path / RunFolder.CONFIG).is_file():
+        _fail("train", f"argument --resume: {folder.path} holds no run to resume")
+    try:
+        return config_from_dict(folder.read_config())
+    except (ValueError, KeyError, TypeError) as exc:
+        _fail(
+            "train",
+            f"argument --resume: {folder.path}/config.json is unreadable: {exc}",
+        )
+
+
+def _same_config(
+    saved: RunConfig, method: str | None, options: dict[str, Any], out: Path
+) -> RunConfig:
+    if method is not None and method != saved.method:
+        _fail("train", f"argument --method: the run in {out} is {saved.method!r}")
+    for field, value in options.items():
+        if getattr(saved, field) != value:
+            _fail(
+                "train",
+                f"argument {_option_name(field)}: {value!r} differs from the run's "
+                f"{getattr(saved, field)!r} (config.json); drop it to resume",
+            )
+    return saved
+
+
+def _print_metrics(metrics: dict[str, Any], path: Path) -> None:
+    shown = ["visited_cells", "visited_pct", "entropy"]
+    extras = [
+        k
+        for k in ("flag_rate", "coverage", "reached_goal", "forward", "backward")
+        if k in metrics
+    ]
+    extras += [k for k in ("xy_distance",) if k in metrics]
+    parts = []
+    for key in shown + extras:
+        value = metrics[key]
+        parts.append(
+            f"{key} {value:.4g}" if isinstance(value, float) else f"{key} {value}"
+        )
+    print(f"{metrics.get('env', '')} {metrics.get('method', '')}: " + ", ".join(parts))
+    if "frames_per_second" in metrics:
+        print(
+            f"{metrics['frames']} frames in {metrics['train_seconds']:.1f} s "
+            f"({metrics['frames_per_second']:.0f} frames/s), evaluation "
+            f"{metrics['eval_seconds']:.1f} s"
+        )
+    print(f"wrote {path}")
+
+
+# -------------------------------------------------------------------- evaluate
+def _evaluate(args: argparse.Namespace) -> int:
+    from torchrl_maxconddiv.trainers.common import EVAL_SEED_OFFSET
+    from torchrl_maxconddiv.trainers.plots import plot_states
+
+    folder = RunFolder(args.run)
+    if not (folder.path / RunFolder.CONFIG).is_file():
+        _fail(
+            "evaluate", f"argument RUN: {args.run} is not a run folder (no config.json)"
+        )
+    if args.checkpoint is not None and not args.checkpoint.is_file():
+        _fail("evaluate", f"argument --checkpoint: {args.checkpoint} does not exist")
+    config = config_from_dict(folder.read_config())
+    if config.algorithm != "random" and (
+        args.checkpoint is None and folder.latest_checkpoint() is None
+    ):
+        _fail("evaluate", f"argument RUN: {args.run} holds no checkpoint")
+    steps = args.eval_steps or config.eval_steps
+    seed = config.seed + EVAL_SEED_OFFSET if args.seed is None else args.seed
+    out = args.out or folder.path / "evaluations" / f"seed{seed}-steps{steps}"
+    try:
+        RunFolder(out).check_writable()
+    except OSError as exc:
+        _fail("evaluate", f"argument --out: {exc}")
+    metrics, episodes = evaluate_run(
+        folder.path,
+        checkpoint=args.checkpoint,
+        steps=steps,
+        seed=seed,
+        exploration=args.exploration,
+    )
+    plot_states(config.env, episodes, Path(out) / "states.png")
+    result = {
+        "run": str(folder.path),
+        "checkpoint": str(args.checkpoint or folder.latest_checkpoint() or ""),
+        "env": config.env,
+        "method": config.method,
+        "eval_steps": steps,
+        "seed": seed,
+        "eval_exploration": args.exploration or config.eval_exploration,
+        **{
+            k: (v if isinstance(v, (bool, int)) else float(v))
+            for k, v in metrics.items()
+        },
+    }
+    write_json(Path(out) / "metrics.json", result)
+    _print_metrics(result, Path(out) / "metrics.json")
+    return 0
+
+
+# ------------------------------------------------------------------------ plot
+def _plot(args: argparse.Namespace) -> int:
+    from torchrl_maxconddiv.trainers.plots import plot_learning_curves
+
+    folders = [RunFolder(path) for path in args.runs]
+    for folder in folders:
+        if not (folder.path / "logs" / "run" / "scalars").is_dir():
+            _fail("plot", f"argument RUN: {folder.path} has no CSV logs")
+    out = args.out or folders[0].figures
+    name = "learning_curves.png" if len(folders) == 1 else "comparison.png"
+    try:
+        RunFolder(out).check_writable()
+    except OSError as exc:
+        _fail("plot", f"argument --out: {exc}")
+    path = plot_learning_curves(folders, Path(out) / name)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
