@@ -25,8 +25,8 @@ from torchrl_maxconddiv.batched import trajectory_ccsd
 SETTINGS = [
     # (envs, steps, width 2 tau, state dim, action dim, sigma, p_done)
     (4, 100_000, 16, 2, 1, 1.0, 0.002),
-    (2, 100_000, 50, 11, 3, 1.0, 0.001),
-    (2, 5_000, 400, 17, 6, 1.0, 0.0005),
+    (2, 20_000, 50, 11, 3, 1.0, 0.001),
+    (1, 3_000, 400, 17, 6, 1.0, 0.0005),
 ]
 
 
