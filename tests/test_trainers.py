@@ -423,3 +423,18 @@ def test_progress_prints_plain_lines_without_tqdm(monkeypatch):
     assert len(lines) == 2  # every 2 batches, and the last one
     assert "512 frames/s" in lines[0] and "intrinsic reward 0.25" in lines[0]
     assert lines[-1].startswith("frames       300/300")
+
+
+def test_resume_after_training_only_evaluates(tmp_path):
+    """Killed during the final evaluation: resuming redoes only the evaluation."""
+    config = tiny_dqn(frames=300, checkpoint_eval_steps=0)
+    path = tmp_path / "run"
+    first = train(config, path)
+    (path / "metrics.json").unlink()  # as if killed before it was written
+    rows = (path / "logs/run/scalars/train/intrinsic_reward.csv").read_text()
+    again = train(config, path, resume=True)
+    timing = {"train_seconds", "eval_seconds", "frames_per_second"}
+    assert {k: v for k, v in again.items() if k not in timing} == {
+        k: v for k, v in first.items() if k not in timing
+    }
+    assert (path / "logs/run/scalars/train/intrinsic_reward.csv").read_text() == rows

@@ -754,11 +754,16 @@ class TrainStats:
         self.last: dict[str, float] = {}
 
     def state_dict(self) -> dict[str, Any]:
-        return {"visited": self.visited.copy(), "episodes": self.episodes}
+        return {
+            "visited": self.visited.copy(),
+            "episodes": self.episodes,
+            "last": dict(self.last),
+        }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.visited = np.array(state["visited"], dtype=bool)
         self.episodes = int(state["episodes"])
+        self.last = dict(state["last"])
 
     def _cells(self, states: torch.Tensor) -> np.ndarray:
         states = states.reshape(-1, states.shape[-1]).double().numpy()

@@ -283,12 +283,12 @@ def _train(config, run, checkpoint, stop_after_batches):
         }
         run.save_checkpoint(state, frames)
 
-    frames = collector._frames
+    frames = 0 if checkpoint is None else checkpoint["frames"]
     progress = Progress(config.frames, frames, config.progress_every)
     start = time.perf_counter()
     stopped, batches_this_call = False, 0
     for batch in collector:
-        frames = collector._frames
+        frames += batch.numel()
         batches += 1
         batches_this_call += 1
         buffer.extend(batch.reshape(-1))

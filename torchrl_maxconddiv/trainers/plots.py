@@ -77,7 +77,7 @@ def plot_learning_curves(runs, path: str | os.PathLike) -> Path:
     left.set_xlabel("frames")
     left.set_ylabel("visited cells")
     if left.get_legend_handles_labels()[0]:
-        left.legend(loc="best", fontsize="small")
+        left.legend(loc="best", fontsize="small", framealpha=0.6)
     right.set_xlabel("frames")
     right.set_ylabel("intrinsic return per episode")
     if len(runs) > 1 and right.get_legend_handles_labels()[0]:
