@@ -157,6 +157,12 @@ class TestTrain:
         assert metrics["method"] == "random" and metrics["seed"] == 3
         printed = capsys.readouterr().out
         assert "visited_cells" in printed and "frames/s" in printed
+        # the random baseline has no policy to load: evaluate draws random actions
+        assert main(["evaluate", str(out), "--eval-steps", "40"]) == 0
+        again = json.loads(
+            (out / "evaluations/seed10003-steps40/metrics.json").read_text()
+        )
+        assert again["method"] == "random" and again["visited_cells"] >= 1
 
     def test_resume_with_other_options_is_refused(self, tmp_path, capsys):
         out = tmp_path / "run"
