@@ -6,13 +6,16 @@ Writes ``<out>/benchmarks.md`` (machine description and every table) and one CSV
 per table. All figures of a table are measured side by side in one process, and
 speed is reported as ratios against the naive paper estimator measured there.
 
-Per env-step cost (ms), for B envs stepping together, full windows of 2 tau:
+Per env-step cost (ms), for B envs stepping together, full windows of 2 tau, on
+transitions of the paper's envs under random actions (rounded to two decimals):
 
 - ``naive``: a faithful re-implementation of the paper's estimator (Appendix E:
   float64, eight Gram matrices by expansion, one env at a time);
 - ``exact``: :func:`torchrl_maxconddiv.ccsd` on all B windows in one call;
 - ``transform``: :class:`MaxCondDivTransform` (incremental path) stepping on
   TensorDicts, what an env pays per step;
+- ``compiled``: the same transform with ``compile=True`` (HalfCheetah, 2 tau = 400,
+  B = 1 and 16 only: each costs a compilation);
 - ``rnd``: TorchRL's ``RNDTransform`` stepping on the same TensorDicts.
 """
 
@@ -26,6 +29,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from torch import nn
@@ -76,13 +80,45 @@ def timeit(fn, min_time: float, min_reps: int = 3) -> float:
     return (time.perf_counter() - start) / reps
 
 
-def random_walk(n_envs: int, steps: int, ds: int, da: int, seed: int = 0):
-    """Transitions (s, a, s') of a unit-noise random walk: [steps, B, 2 ds + da]."""
-    gen = torch.Generator().manual_seed(seed)
-    noise = torch.randn(steps + 1, n_envs, ds, generator=gen) * 0.3
-    s = noise.cumsum(0)
-    a = torch.rand(steps, n_envs, da, generator=gen) * 2 - 1
-    return torch.cat([s[:-1], a, s[1:]], -1)
+GYM_IDS = {
+    "MountainCar": ("MountainCar-v0", {}),
+    "Hopper": ("Hopper-v5", {"terminate_when_unhealthy": False}),
+    "HalfCheetah": ("HalfCheetah-v5", {}),
+    "Ant": (
+        "Ant-v5",
+        {
+            "terminate_when_unhealthy": False,
+            "exclude_current_positions_from_observation": False,
+            "include_cfrc_ext_in_observation": False,
+        },
+    ),
+}
+
+
+def env_transitions(env: str, n_envs: int, steps: int, seed: int = 0) -> torch.Tensor:
+    """Transitions (s, a, s') of the paper's env under uniform random actions.
+
+    Gymnasium's default observations (the paper's Table 1 dims), rounded to two
+    decimals as in the paper; ``[steps, B, 2 ds + da]`` float32, one episode per
+    env (MountainCar's action is its index).
+    """
+    import gymnasium as gym
+
+    env_id, kwargs = GYM_IDS[env]
+    out = []
+    for b in range(n_envs):
+        e = gym.make(env_id, max_episode_steps=steps + 1, **kwargs)
+        e.action_space.seed(seed + b)
+        s, _ = e.reset(seed=seed + b)
+        rows = []
+        for _ in range(steps):
+            a = e.action_space.sample()
+            s2, *_ = e.step(a)
+            rows.append(np.concatenate([s, np.atleast_1d(a), s2]).round(2))
+            s = s2
+        out.append(np.stack(rows))
+        e.close()
+    return torch.as_tensor(np.stack(out, 1), dtype=torch.float32)
 
 
 def step_tds(z: torch.Tensor, ds: int, da: int, device: str):
@@ -105,10 +141,13 @@ def bench_step_costs(quick: bool, device: str) -> list[dict]:
     rows = []
     min_time = 0.05 if quick else 0.3
     batches = (1, 16) if quick else BATCHES
+    data = {
+        env: env_transitions(env, max(batches), max(WIDTHS) + 64) for env in ENV_DIMS
+    }
     for env, (ds, da) in ENV_DIMS.items():
         for width in WIDTHS:
             for b in batches:
-                z = random_walk(b, width + 64, ds, da).to(device)
+                z = data[env][: width + 64, :b].to(device)
                 x_dim = ds + da
                 w = z[-width:].transpose(0, 1)  # [B, W, d], the last full window
                 half = width // 2
@@ -141,6 +180,20 @@ def bench_step_costs(quick: bool, device: str) -> list[dict]:
 
                 t_transform = timeit(transform_step, min_time)
 
+                t_compiled = None
+                if env == "HalfCheetah" and width == 400 and b in (1, 16):
+                    compiled = MaxCondDivTransform(tau=half, sigma=1.0, compile=True)
+                    compiled = compiled.to(device)
+                    for root, nxt in tds[:width]:
+                        compiled._step(root, nxt.clone())
+                    cursor_c = iter(tds[width:] * 10_000)
+
+                    def compiled_step(compiled=compiled, cursor=cursor_c):
+                        root, nxt = next(cursor)
+                        compiled._step(root, nxt.clone())
+
+                    t_compiled = timeit(compiled_step, min_time)
+
                 rnd = RNDTransform(
                     nn.Sequential(nn.Linear(ds, 64), nn.ReLU(), nn.Linear(64, 64)),
                     nn.Sequential(nn.Linear(ds, 64), nn.ReLU(), nn.Linear(64, 64)),
@@ -165,9 +218,15 @@ def bench_step_costs(quick: bool, device: str) -> list[dict]:
                         "naive_ms": 1e3 * t_naive / b,
                         "exact_ms": 1e3 * t_exact / b,
                         "transform_ms": 1e3 * t_transform / b,
+                        "compiled_ms": None
+                        if t_compiled is None
+                        else 1e3 * t_compiled / b,
                         "rnd_ms": 1e3 * t_rnd / b,
                         "naive/transform": t_naive / t_transform,
                         "naive/exact": t_naive / t_exact,
+                        "naive/compiled": None
+                        if t_compiled is None
+                        else t_naive / t_compiled,
                         "state_bytes_per_env": state_bytes,
                         "gram_bytes_per_env": 8 * width * width,
                     }
