@@ -13,7 +13,11 @@ setup:
 	$(PYTHON) -m pip install --quiet -e ".[test,experiments]"
 
 demo: setup
-	$(PYTHON) -m torchrl_maxconddiv.demo
+	rm -rf runs/demo-maxconddiv runs/demo-random
+	$(PYTHON) -m torchrl_maxconddiv.cli train --env mountaincar --frames 20000 --out runs/demo-maxconddiv --quiet
+	$(PYTHON) -m torchrl_maxconddiv.cli train --env mountaincar --frames 20000 --method random --out runs/demo-random --quiet
+	@echo "== MaxCondDiv (DQN) ==" && cat runs/demo-maxconddiv/metrics.json
+	@echo "== random ==" && cat runs/demo-random/metrics.json
 
 lint:
 	$(PYTHON) -m ruff check .
