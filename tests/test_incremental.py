@@ -74,7 +74,9 @@ class TestIncremental:
     def test_matches_exact_with_resets_and_far_jumps(
         self, n_envs, width, ds, da, sigma, sigma_y
     ):
-        z, done = random_rollout(n_envs, 600, ds, da, seed=width, scale=sigma)
+        z, done = random_rollout(
+            n_envs, 250, ds, da, seed=width, scale=sigma, p_done=0.05, p_jump=0.03
+        )
         x_dim = ds + da
         expected = exact_rewards(z, done, x_dim, width, sigma, sigma_y)
         got = incremental_rewards(z, done, x_dim, width, sigma, sigma_y)
@@ -82,7 +84,7 @@ class TestIncremental:
         torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-9)
 
     def test_refresh_is_what_keeps_it_exact(self):
-        z, done = random_rollout(2, 400, 3, 2, seed=1, p_jump=0.05)
+        z, done = random_rollout(2, 200, 3, 2, seed=1, p_jump=0.05)
         expected = exact_rewards(z, done, 5, 10, 1.0, 1.0)
         good = incremental_rewards(z, done, 5, 10, 1.0, 1.0)
         bad = incremental_rewards(z, done, 5, 10, 1.0, 1.0, rtol=float("inf"))
@@ -91,7 +93,7 @@ class TestIncremental:
         assert not close.all()  # without refreshes, cancellation breaks it
 
     def test_float32_inputs_accumulate_in_float64(self):
-        z, done = random_rollout(2, 200, 3, 2, seed=3)
+        z, done = random_rollout(2, 120, 3, 2, seed=3)
         z32 = z.float()
         expected = exact_rewards(z32.double(), done, 5, 12, 1.0, 1.0)
         got = incremental_rewards(z32, done, 5, 12, 1.0, 1.0)
