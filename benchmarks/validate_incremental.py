@@ -48,6 +48,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results/benchmarks")
     args = parser.parse_args(argv)
+    torch.set_num_threads(1)  # small sequential kernels: threads only add hand-offs
     rows = []
     for n_envs, steps, width, ds, da, sigma, p_done in SETTINGS:
         z, done = rollout(n_envs, steps, ds, da, sigma, p_done)

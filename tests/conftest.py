@@ -5,6 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 
+# The suite runs many small tensor ops on a 2-core machine; intra-op threads
+# only add hand-offs there (and collapse under load).
+torch.set_num_threads(1)
+
 
 @pytest.fixture(
     params=[
