@@ -90,9 +90,9 @@ class MaxCondDivTransform(Transform):
             to ~1e-9 relative; ``"exact"``: recompute the estimator on every
             window, O(tau^2 d) (the only choice for ``divergence="joint"``).
         compile: run the incremental step through :func:`torch.compile`
-            (fuses its ~80 small kernels; about 4x faster per step on one env,
-            after a compilation of ~30 s per process and shape). Default
-            ``False``.
+            (fuses some of its small kernels: 1.3-1.8x faster per step in
+            ``results/benchmarks``, after a compilation of tens of seconds per
+            process and shape). Default ``False``.
 
     A non-finite value in an observation or an action raises a
     :class:`ValueError` naming the key, before any state is changed.
