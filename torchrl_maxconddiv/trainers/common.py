@@ -84,6 +84,7 @@ __all__ = [
     "gym_env_state",
     "load_gym_env_state",
     "load_rng_state",
+    "restore_training",
     "make_eval_env",
     "make_logger",
     "make_train_env",
@@ -92,6 +93,7 @@ __all__ = [
     "rng_state",
     "seed_everything",
     "snapshot_collector",
+    "training_state",
 ]
 
 #: Bumped when the layout of a checkpoint changes.
@@ -492,6 +494,55 @@ def load_rng_state(state: Mapping[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])
+
+
+def restore_training(
+    checkpoint: Mapping[str, Any],
+    modules: Mapping[str, Any],
+    collector: Any,
+    env: EnvBase,
+    logger: Any,
+    stats: Any,
+    run: RunFolder,
+) -> tuple[int, float]:
+    """Loads a checkpoint of :func:`training_state`; the RNGs last.
+
+    ``modules`` maps checkpoint keys to the trainer's own state holders
+    (networks, loss, optimiser, replay buffer). Returns ``(batches,
+    train_seconds)``.
+    """
+    for name, module in modules.items():
+        module.load_state_dict(checkpoint[name])
+    restore_collector(collector, env, checkpoint["collector"])
+    restore_logger(logger, checkpoint["logger"], run)
+    stats.load_state_dict(checkpoint["stats"])
+    load_rng_state(checkpoint["rng"])
+    return checkpoint["batches"], checkpoint["train_seconds"]
+
+
+def training_state(
+    modules: Mapping[str, Any],
+    collector: Any,
+    env: EnvBase,
+    logger: Any,
+    stats: Any,
+    *,
+    frames: int,
+    batches: int,
+    train_seconds: float,
+) -> dict[str, Any]:
+    """Everything a run needs to continue identically, at a batch boundary."""
+    return {
+        "version": CHECKPOINT_VERSION,
+        "frames": frames,
+        "batches": batches,
+        "train_seconds": train_seconds,
+        **{name: module.state_dict() for name, module in modules.items()},
+        "collector": snapshot_collector(collector, env),
+        "logger": logger.state_dict(),
+        "stats": stats.state_dict(),
+        "rng": rng_state(),
+    }
 
 
 def snapshot_collector(collector: Any, env: EnvBase) -> dict[str, Any]:

@@ -42,7 +42,6 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from torchrl_maxconddiv.trainers.common import (
-    CHECKPOINT_VERSION,
     ConfigError,
     Progress,
     RunConfig,
@@ -55,15 +54,12 @@ from torchrl_maxconddiv.trainers.common import (
     checkpoint_eval,
     finish_run,
     load_checkpoint,
-    load_rng_state,
     make_logger,
     make_train_env,
     policy_in_key,
-    restore_collector,
-    restore_logger,
-    rng_state,
+    restore_training,
     seed_everything,
-    snapshot_collector,
+    training_state,
 )
 
 __all__ = ["PPOConfig", "check_ppo_config", "make_ppo_modules", "train_ppo"]
@@ -247,33 +243,29 @@ def _train(config, run, checkpoint, stop_after_batches):
     stats = TrainStats(config.env)
     batches, train_seconds = 0, 0.0
 
-    # Resume: every piece of state, the RNGs last.
-    if checkpoint is not None:
-        policy.load_state_dict(checkpoint["policy"])
-        value.load_state_dict(checkpoint["value"])
-        optimizer.load_state_dict(checkpoint["optimizer"])
-        buffer.load_state_dict(checkpoint["buffer"])
-        restore_collector(collector, env, checkpoint["collector"])
-        restore_logger(logger, checkpoint["logger"], run)
-        stats.load_state_dict(checkpoint["stats"])
-        batches, train_seconds = checkpoint["batches"], checkpoint["train_seconds"]
-        load_rng_state(checkpoint["rng"])
+    state_holders = {
+        "policy": policy,
+        "value": value,
+        "optimizer": optimizer,
+        "buffer": buffer,
+    }
+    if checkpoint is not None:  # every piece of state, the RNGs last
+        batches, train_seconds = restore_training(
+            checkpoint, state_holders, collector, env, logger, stats, run
+        )
 
     def save_checkpoint(frames: int) -> None:
-        state = {
-            "version": CHECKPOINT_VERSION,
-            "frames": frames,
-            "batches": batches,
-            "train_seconds": train_seconds + time.perf_counter() - start,
-            "policy": policy.state_dict(),
-            "value": value.state_dict(),
-            "optimizer": optimizer.state_dict(),
-            "buffer": buffer.state_dict(),
-            "collector": snapshot_collector(collector, env),
-            "logger": logger.state_dict(),
-            "stats": stats.state_dict(),
-            "rng": rng_state(),
-        }
+        elapsed = train_seconds + time.perf_counter() - start
+        state = training_state(
+            state_holders,
+            collector,
+            env,
+            logger,
+            stats,
+            frames=frames,
+            batches=batches,
+            train_seconds=elapsed,
+        )
         run.save_checkpoint(state, frames)
 
     frames = 0 if checkpoint is None else checkpoint["frames"]

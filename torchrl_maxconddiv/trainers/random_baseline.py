@@ -28,7 +28,6 @@ import torch
 from torchrl.collectors import Collector
 
 from torchrl_maxconddiv.trainers.common import (
-    CHECKPOINT_VERSION,
     ConfigError,
     Progress,
     RunConfig,
@@ -41,15 +40,12 @@ from torchrl_maxconddiv.trainers.common import (
     checkpoint_eval,
     finish_run,
     load_checkpoint,
-    load_rng_state,
     make_logger,
     make_train_env,
     random_policy,
-    restore_collector,
-    restore_logger,
-    rng_state,
+    restore_training,
     seed_everything,
-    snapshot_collector,
+    training_state,
 )
 
 __all__ = ["RandomConfig", "train_random"]
@@ -123,24 +119,24 @@ def _train(config, run, checkpoint, stop_after_batches):
     stats = TrainStats(config.env)
     batches, train_seconds = 0, 0.0
 
-    if checkpoint is not None:
-        restore_collector(collector, env, checkpoint["collector"])
-        restore_logger(logger, checkpoint["logger"], run)
-        stats.load_state_dict(checkpoint["stats"])
-        batches, train_seconds = checkpoint["batches"], checkpoint["train_seconds"]
-        load_rng_state(checkpoint["rng"])
+    state_holders: dict = {}  # the random policy has no state
+    if checkpoint is not None:  # every piece of state, the RNGs last
+        batches, train_seconds = restore_training(
+            checkpoint, state_holders, collector, env, logger, stats, run
+        )
 
     def save_checkpoint(frames: int) -> None:
-        state = {
-            "version": CHECKPOINT_VERSION,
-            "frames": frames,
-            "batches": batches,
-            "train_seconds": train_seconds + time.perf_counter() - start,
-            "collector": snapshot_collector(collector, env),
-            "logger": logger.state_dict(),
-            "stats": stats.state_dict(),
-            "rng": rng_state(),
-        }
+        elapsed = train_seconds + time.perf_counter() - start
+        state = training_state(
+            state_holders,
+            collector,
+            env,
+            logger,
+            stats,
+            frames=frames,
+            batches=batches,
+            train_seconds=elapsed,
+        )
         run.save_checkpoint(state, frames)
 
     frames = 0 if checkpoint is None else checkpoint["frames"]
