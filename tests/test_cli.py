@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from torchrl_maxconddiv.cli import main
@@ -205,7 +206,9 @@ class TestEvaluateAndPlot:
         metrics = json.loads((out / "metrics.json").read_text())
         assert metrics["eval_steps"] == 50 and metrics["seed"] == 5
         assert {"visited_cells", "visited_pct", "entropy"} <= metrics.keys()
-        assert (out / "states.png").is_file()
+        assert (out / "states.png").is_file() and (out / "states_kde.png").is_file()
+        states = np.load(out / "evaluation_states.npz")["states"]
+        assert states.shape == (51, 2)  # 50 steps of MountainCar: one episode
         assert main([*argv, "--exploration", "deterministic"]) == 0
         assert (tiny_run / "evaluations" / "seed5-steps50" / "metrics.json").is_file()
 

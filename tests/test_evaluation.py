@@ -20,6 +20,7 @@ from torchrl_maxconddiv.evaluation import (
     episodes_from_rollout,
     evaluate_episodes,
     exploration_metrics,
+    kde_grid,
     maze_coverage,
     mountaincar_flag_rate,
     rollout_episodes,
@@ -263,3 +264,43 @@ class TestRolloutGlue:
         # without a seed, two calls draw different actions
         d, e = rollout_episodes(env, 50), rollout_episodes(env, 50)
         assert not np.array_equal(d[0], e[0])
+
+
+class TestKDE:
+    def test_one_point_is_a_gaussian(self):
+        xs, ys, d = kde_grid(np.array([[1.0, -2.0]]), (0, -4), (2, 0), (3, 5), (0.5, 2))
+        assert xs.tolist() == [0, 1, 2] and ys.tolist() == [-4, -3, -2, -1, 0]
+        gx = np.exp(-0.5 * ((xs - 1) / 0.5) ** 2) / (math.sqrt(2 * math.pi) * 0.5)
+        gy = np.exp(-0.5 * ((ys + 2) / 2) ** 2) / (math.sqrt(2 * math.pi) * 2)
+        np.testing.assert_allclose(d, np.outer(gx, gy), rtol=1e-12)
+        assert d[1, 2] == d.max()
+
+    def test_mean_of_the_points_kernels_and_mass_one(self):
+        points = np.array([[0.0, 0.0], [0.0, 0.0], [3.0, 1.0]])
+        args = ((-10, -10), (10, 10), (201, 201), (1.0, 1.0))
+        _, _, both = kde_grid(points, *args)
+        _, _, a = kde_grid(points[:1], *args)
+        _, _, b = kde_grid(points[2:], *args)
+        np.testing.assert_allclose(both, (2 * a + b) / 3, rtol=1e-12)
+        assert abs(both.sum() * 0.1 * 0.1 - 1) < 1e-6  # a Riemann sum of the mass
+
+    def test_scotts_bandwidth_and_its_floor(self):
+        rng = np.random.default_rng(0)
+        points = np.stack([rng.normal(0, 2, 64), np.full(64, 5.0)], axis=1)
+        h = points[:, 0].std() * 64 ** (-1 / 6)  # Scott: std N^(-1/6) = std / 2
+        _, _, auto = kde_grid(points, (-5, 0), (5, 10), (11, 11))
+        _, _, given = kde_grid(points, (-5, 0), (5, 10), (11, 11), (h, 0.1))
+        np.testing.assert_allclose(auto, given, rtol=1e-12)  # floor: 1 % of 10
+
+    @pytest.mark.parametrize(
+        "points, bandwidth",
+        [
+            (np.zeros((0, 2)), None),
+            (np.zeros((3, 3)), None),
+            (np.array([[np.nan, 0.0]]), None),
+            (np.zeros((1, 2)), (1.0, 0.0)),
+        ],
+    )
+    def test_bad_input_raises(self, points, bandwidth):
+        with pytest.raises(ValueError):
+            kde_grid(points, (0, 0), (1, 1), (4, 4), bandwidth)

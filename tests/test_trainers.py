@@ -25,10 +25,12 @@ from torchrl_maxconddiv.trainers import (
     train,
 )
 from torchrl_maxconddiv.trainers.common import (
+    EVAL_STATES,
     Progress,
     ResumableEnv,
     checkpoint_due,
     load_checkpoint,
+    load_episodes,
     make_train_env,
     read_scalars,
 )
@@ -84,6 +86,9 @@ def assert_finished_run(path: Path, config) -> dict:
     for name in EXPECTED_FILES:
         assert (path / name).is_file(), name
     assert (path / "figures" / "states.png").stat().st_size > 0
+    assert (path / "figures" / "states_kde.png").stat().st_size > 0
+    episodes = load_episodes(path / EVAL_STATES)
+    assert sum(len(e) - 1 for e in episodes) == config.eval_steps
     assert (path / "figures" / "learning_curves.png").stat().st_size > 0
     assert list((path / "logs" / "run" / "scalars").glob("**/*.csv"))
     assert RunFolder(path).latest_checkpoint() is not None

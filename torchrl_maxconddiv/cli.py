@@ -188,8 +188,9 @@ def _parser() -> _Parser:
         "evaluate",
         help="evaluate a run's policy again",
         description="Run a trained policy (default: the run's latest checkpoint) "
-        "for --eval-steps steps, ignoring done, and write metrics.json and "
-        "states.png into --out.",
+        "for --eval-steps steps, ignoring done, and write metrics.json, "
+        "states.png, states_kde.png and the states (evaluation_states.npz) into "
+        "--out.",
     )
     eval_p.add_argument("run", type=Path, metavar="RUN", help="a run folder")
     eval_p.add_argument(
@@ -449,8 +450,12 @@ def _print_metrics(metrics: dict[str, Any], path: Path) -> None:
 
 # -------------------------------------------------------------------- evaluate
 def _evaluate(args: argparse.Namespace) -> int:
-    from torchrl_maxconddiv.trainers.common import EVAL_SEED_OFFSET
-    from torchrl_maxconddiv.trainers.plots import plot_states
+    from torchrl_maxconddiv.trainers.common import (
+        EVAL_SEED_OFFSET,
+        EVAL_STATES,
+        save_episodes,
+    )
+    from torchrl_maxconddiv.trainers.plots import plot_kde, plot_states
 
     folder = RunFolder(args.run)
     if not (folder.path / RunFolder.CONFIG).is_file():
@@ -479,6 +484,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         exploration=args.exploration,
     )
     plot_states(config.env, episodes, Path(out) / "states.png")
+    plot_kde(config.env, episodes, Path(out) / "states_kde.png")
+    save_episodes(episodes, Path(out) / EVAL_STATES)
     result = {
         "run": str(folder.path),
         "checkpoint": str(args.checkpoint or folder.latest_checkpoint() or ""),

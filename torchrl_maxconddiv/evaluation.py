@@ -47,6 +47,7 @@ __all__ = [
     "episodes_from_rollout",
     "evaluate_episodes",
     "exploration_metrics",
+    "kde_grid",
     "maze_coverage",
     "mountaincar_flag_rate",
     "rollout_episodes",
@@ -323,6 +324,69 @@ def evaluate_episodes(name: str, episodes: Sequence[np.ndarray]) -> dict[str, An
     else:  # ant
         metrics["xy_distance"] = xy_distance(eps, (0, 1))
     return metrics
+
+
+# ------------------------------------------------------- kernel density
+def kde_grid(
+    points: np.ndarray,
+    lows: Sequence[float],
+    highs: Sequence[float],
+    n: Sequence[int] = (100, 100),
+    bandwidth: Sequence[float] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    r"""A 2-D Gaussian kernel density estimate of ``points`` on a regular grid.
+
+    The density at ``(x, y)`` is
+    :math:`\frac{1}{N} \sum_k \mathcal{N}(x; p_{k,0}, h_0^2)\,
+    \mathcal{N}(y; p_{k,1}, h_1^2)`: one axis-aligned Gaussian per point (a
+    diagonal bandwidth; ``scipy.stats.gaussian_kde`` uses the points' full
+    covariance instead). The default bandwidth is Scott's rule per dimension,
+    :math:`h_d = \mathrm{std}_d \, N^{-1/6}`, with a floor of 1 % of the
+    range (so a constant coordinate still gives a finite bump). The sum is
+    separable, so it costs ``O(N (n_0 + n_1) + N n_0 n_1)`` as two small
+    matrix products, with no ``N x n_0 n_1`` array.
+
+    Args:
+        points: ``[N, 2]`` (N >= 1), finite.
+        lows, highs: the grid's range per dimension.
+        n: grid points per dimension (the grid includes both ends).
+        bandwidth: ``(h_0, h_1)``, positive; ``None``: Scott's rule.
+
+    Returns:
+        ``(xs, ys, density)``: the grid's coordinates ``[n_0]``, ``[n_1]`` and the
+        density ``[n_0, n_1]`` (``density[i, j]`` at ``(xs[i], ys[j])``),
+        normalised over the whole plane (mass outside the range is not
+        renormalised in).
+
+    Examples:
+        >>> xs, ys, d = kde_grid(np.zeros((1, 2)), (-1, -1), (1, 1), (3, 3), (1, 1))
+        >>> round(float(d[1, 1]), 6)  # 1 / (2 pi)
+        0.159155
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 2 or len(points) == 0:
+        raise ValueError(f"points must be [N >= 1, 2], got {points.shape}.")
+    if not np.isfinite(points).all():
+        raise ValueError("points must be finite.")
+    lows = np.asarray(lows, dtype=np.float64)
+    highs = np.asarray(highs, dtype=np.float64)
+    if bandwidth is None:
+        floor = 0.01 * (highs - lows)
+        h = np.maximum(points.std(axis=0) * len(points) ** (-1 / 6), floor)
+    else:
+        h = np.asarray(bandwidth, dtype=np.float64)
+        if h.shape != (2,) or not (h > 0).all():
+            raise ValueError(f"bandwidth must be two positive numbers, got {h}.")
+    xs = np.linspace(lows[0], highs[0], int(n[0]))
+    ys = np.linspace(lows[1], highs[1], int(n[1]))
+
+    def kernel(axis: np.ndarray, coords: np.ndarray, width: float) -> np.ndarray:
+        z = (axis[None, :] - coords[:, None]) / width
+        return np.exp(-0.5 * z * z) / (math.sqrt(2 * math.pi) * width)
+
+    kx = kernel(xs, points[:, 0], h[0])  # [N, n_0]
+    ky = kernel(ys, points[:, 1], h[1])  # [N, n_1]
+    return xs, ys, kx.T @ ky / len(points)
 
 
 # ------------------------------------------------------------ TorchRL glue

@@ -961,6 +961,29 @@ def _json_metrics(metrics: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+#: The final evaluation's states, in the run folder (see :func:`save_episodes`).
+EVAL_STATES = "evaluation_states.npz"
+
+
+def save_episodes(episodes: Sequence[np.ndarray], path: str | os.PathLike) -> Path:
+    """Saves episodes as ``states`` (all of them, concatenated, float32) and
+    ``lengths`` (int64) in an ``.npz``; :func:`load_episodes` reads it back."""
+    path = Path(path)
+    states = np.concatenate([np.asarray(e, dtype=np.float32) for e in episodes])
+    lengths = np.array([len(e) for e in episodes], dtype=np.int64)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, states=states, lengths=lengths)
+    os.replace(tmp, path)
+    return path
+
+
+def load_episodes(path: str | os.PathLike) -> list[np.ndarray]:
+    """The episodes written by :func:`save_episodes`."""
+    with np.load(path) as data:
+        states, lengths = data["states"], data["lengths"]
+    return np.split(states, np.cumsum(lengths)[:-1])
+
+
 def finish_run(
     config: RunConfig,
     run: RunFolder,
@@ -972,13 +995,19 @@ def finish_run(
     logger: Any,
 ) -> dict[str, Any]:
     """The final evaluation, the figures, then ``metrics.json`` (last)."""
-    from torchrl_maxconddiv.trainers.plots import plot_learning_curves, plot_states
+    from torchrl_maxconddiv.trainers.plots import (
+        plot_kde,
+        plot_learning_curves,
+        plot_states,
+    )
 
     start = time.perf_counter()
     metrics, episodes = evaluate_policy(config, policy, config.eval_steps)
     eval_seconds = time.perf_counter() - start
     logger.flush()
+    save_episodes(episodes, run.path / EVAL_STATES)
     plot_states(config.env, episodes, run.figures / "states.png")
+    plot_kde(config.env, episodes, run.figures / "states_kde.png")
     if config.logger == "csv":
         plot_learning_curves(run, run.figures / "learning_curves.png")
     result = {

@@ -3,7 +3,8 @@
 - :func:`plot_learning_curves`: visited cells over training (the training data's
   cumulative count, and the small evaluation of each checkpoint) and the
   cumulative intrinsic reward per episode, from the run's CSV logs;
-- :func:`plot_states`: the evaluation's visited states on the env's grid.
+- :func:`plot_states`: the evaluation's visited states on the env's grid;
+- :func:`plot_kde`: their kernel density (the paper's Figs. 3-4 heatmaps).
 """
 
 from __future__ import annotations
@@ -14,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from torchrl_maxconddiv.evaluation import EVAL_GRIDS
+from torchrl_maxconddiv.evaluation import EVAL_GRIDS, kde_grid
 
-__all__ = ["plot_learning_curves", "plot_states"]
+__all__ = ["kde_extent", "plot_kde", "plot_learning_curves", "plot_states"]
 
 #: Axis labels of the evaluation grids' dimensions (``EVAL_GRIDS``).
 _AXES = {
@@ -114,6 +115,64 @@ def plot_states(
     else:  # pragma: no cover - every default grid is 2-D
         ax.hist(states[:, grid.dims[0]], bins=grid.bins[0])
     ax.set_title(f"{env_name}: {len(states)} evaluation states")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+#: Envs whose KDE heatmap spans the whole evaluation grid; the MuJoCo grids are
+#: far wider than what short runs reach, so their heatmaps span the data.
+_GRID_EXTENT = ("maze", "open_grid", "mountaincar")
+
+
+def kde_extent(env_name: str, points: np.ndarray) -> tuple[tuple, tuple]:
+    """``(lows, highs)`` of an env's heatmap: the grid's range (maze, open grid,
+    MountainCar) or the points' range padded by 10 % on each side (MuJoCo)."""
+    grid = EVAL_GRIDS[env_name]
+    if env_name in _GRID_EXTENT:
+        return tuple(grid.lows), tuple(grid.highs)
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    pad = np.maximum(0.1 * (hi - lo), 1e-3)
+    return tuple(lo - pad), tuple(hi + pad)
+
+
+def plot_kde(
+    env_name: str,
+    episodes: Sequence[np.ndarray],
+    path: str | os.PathLike,
+    *,
+    title: str | None = None,
+    n: int = 100,
+) -> Path:
+    """Draws the Gaussian kernel density of the episodes' states (PNG).
+
+    The two dimensions of the env's evaluation grid (``EVAL_GRIDS``), the
+    density from :func:`~torchrl_maxconddiv.evaluation.kde_grid` (Scott's
+    bandwidth) on ``n x n`` points over :func:`kde_extent`. The maze and open
+    grid are drawn as the layout is printed: column to the right, row down.
+    """
+    grid = EVAL_GRIDS[env_name]
+    states = np.concatenate([np.asarray(e, dtype=np.float64) for e in episodes])
+    points = states[:, list(grid.dims[:2])]
+    lows, highs = kde_extent(env_name, points)
+    xs, ys, density = kde_grid(points, lows, highs, (n, n))
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(4.8, 4))
+    xlabel, ylabel = _AXES.get(env_name, ("state[0]", "state[1]"))
+    if env_name in ("maze", "open_grid"):  # rows down, columns across
+        image = ax.pcolormesh(ys, xs, density, cmap="viridis", shading="auto")
+        ax.invert_yaxis()
+        ax.set_aspect("equal")
+        xlabel, ylabel = ylabel, xlabel
+    else:
+        image = ax.pcolormesh(xs, ys, density.T, cmap="viridis", shading="auto")
+    fig.colorbar(image, ax=ax, label="density")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title or f"{env_name}: KDE of {len(states)} states", fontsize=9)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
