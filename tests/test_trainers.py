@@ -358,6 +358,25 @@ class TestEnv:
         env.close()
 
 
+class TestTabularQ:
+    def test_cell_onehot(self):
+        from torchrl_maxconddiv.trainers.dqn import CellOneHot
+
+        out = CellOneHot(20)(torch.tensor([[0.0, 0.0], [2.0, 3.0], [19.0, 19.0]]))
+        assert out.shape == (3, 400) and out.sum(-1).tolist() == [1, 1, 1]
+        assert out.argmax(-1).tolist() == [0, 43, 399]
+
+    def test_tabular_dqn_trains_one_q_value_per_cell(self, tmp_path):
+        config = tiny_dqn(env="maze", q_input="cell_onehot", checkpoint_eval_steps=0)
+        metrics = train(config, tmp_path / "run")
+        assert_finished_run(tmp_path / "run", config)
+        _, policy = load_policy(tmp_path / "run")
+        weight = policy[0].module[0].module[1].weight  # QValueActor -> Sequential
+        assert weight.shape == (4, 400) and weight.abs().sum() > 0
+        visited = set(map(tuple, load_episodes(tmp_path / "run" / EVAL_STATES)[0]))
+        assert metrics["visited_free_cells"] == len(visited)
+
+
 class TestConfig:
     @pytest.mark.parametrize(
         ("config", "field"),
@@ -369,6 +388,8 @@ class TestConfig:
             (tiny_dqn(gamma=1.0), "gamma"),
             (tiny_dqn(eps_end=1.5), "eps_end"),
             (tiny_dqn(hidden=()), "hidden"),
+            (tiny_dqn(q_input="table"), "q_input"),
+            (tiny_dqn(env="mountaincar", q_input="cell_onehot"), "q_input"),
             (tiny_dqn(logger="nope"), "logger"),
             (tiny_dqn(tau=0), "tau"),
             (tiny_ppo(env="maze"), "env"),

@@ -38,6 +38,7 @@ from torchrl.envs import EnvBase
 from torchrl.modules import MLP, EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, SoftUpdate
 
+from torchrl_maxconddiv.envs.maze import MAZE_SIZE
 from torchrl_maxconddiv.trainers.common import (
     ConfigError,
     Progress,
@@ -90,6 +91,12 @@ class DQNConfig(RunConfig):
     hidden: tuple[int, ...] = (64, 64)
     #: Activation of the hidden layers: ``"relu"`` or ``"tanh"``.
     activation: Literal["relu", "tanh"] = "relu"
+    #: What the Q-network reads: ``"coords"``, the observation scaled to
+    #: ``[-1, 1]`` through the MLP of ``hidden``; or ``"cell_onehot"`` (maze,
+    #: open grid only), the one-hot of the agent's cell (400 inputs) through one
+    #: linear layer, i.e. a table of Q-values, tabular Q-learning (``hidden`` is
+    #: then unused).
+    q_input: Literal["coords", "cell_onehot"] = "coords"
     #: Epsilon-greedy: epsilon at the start, at the end, and the frames it takes
     #: to go (linearly) from one to the other.
     eps_init: float = 1.0
@@ -136,6 +143,11 @@ def check_dqn_config(config: DQNConfig) -> None:
     if not config.hidden or any(not isinstance(h, int) or h < 1 for h in config.hidden):
         raise ConfigError("hidden", f"must be positive ints, got {config.hidden!r}.")
     check_choice("activation", config.activation, tuple(_ACTIVATIONS))
+    check_choice("q_input", config.q_input, ("coords", "cell_onehot"))
+    if config.q_input == "cell_onehot" and config.env not in ("maze", "open_grid"):
+        raise ConfigError(
+            "q_input", f"'cell_onehot' needs a grid env, not {config.env!r}."
+        )
     for name in ("eps_init", "eps_end"):
         value = getattr(config, name)
         check_positive(name, value, allow_zero=True)
@@ -196,12 +208,20 @@ def make_dqn_policy(
     """
     in_key = policy_in_key(env)
     action_spec = env.action_spec_unbatched
-    q_net = MLP(
-        in_features=env.observation_spec[in_key].shape[-1],
-        out_features=action_spec.shape[-1],
-        num_cells=list(config.hidden),
-        activation_class=_ACTIVATIONS[config.activation],
-    )
+    if config.q_input == "cell_onehot":
+        in_key = "observation"  # the integer (row, col), not the scaled one
+        n_actions = action_spec.shape[-1]
+        q_net = nn.Sequential(
+            CellOneHot(MAZE_SIZE), nn.Linear(MAZE_SIZE**2, n_actions, bias=False)
+        )
+        nn.init.zeros_(q_net[1].weight)
+    else:
+        q_net = MLP(
+            in_features=env.observation_spec[in_key].shape[-1],
+            out_features=action_spec.shape[-1],
+            num_cells=list(config.hidden),
+            activation_class=_ACTIVATIONS[config.activation],
+        )
     actor = QValueActor(q_net, in_keys=[in_key], spec=action_spec)
     egreedy = EGreedyModule(
         action_spec,
@@ -210,6 +230,20 @@ def make_dqn_policy(
         annealing_num_steps=config.eps_decay_frames,
     )
     return actor, egreedy, TensorDictSequential(actor, egreedy)
+
+
+class CellOneHot(nn.Module):
+    """``[..., 2]`` grid positions (row, col), integers as floats, to the
+    ``[..., size * size]`` one-hot of the cell ``row * size + col``."""
+
+    def __init__(self, size: int) -> None:
+        super().__init__()
+        self.size = size
+
+    def forward(self, position: torch.Tensor) -> torch.Tensor:
+        cell = position.round().long().clamp(0, self.size - 1)
+        index = cell[..., 0] * self.size + cell[..., 1]
+        return nn.functional.one_hot(index, self.size * self.size).to(position.dtype)
 
 
 def _train(config, run, checkpoint, stop_after_batches):

@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# MuJoCo (Hopper, HalfCheetah, Ant): PPO on MaxCondDiv's reward alone against
+# the random policy with the same budget, seeds 0-2. The paper trains 1,000,000
+# frames; this 2-core CPU machine runs PPO at tens of frames/s, so the budget
+# here is FRAMES (default 32,000: 8 PPO batches of 4 envs x 1,000 steps).
+# Writes results/mujoco/<env>-<method>-seed<S>/ (full checkpoints and all
+# policies but the final one removed) and results/mujoco/summary.{json,md}.
+# Finished runs are skipped, so a second call completes an interrupted sweep.
+#   bash scripts/mujoco.sh            # or: FRAMES=16000 bash scripts/mujoco.sh
+# STREAM=ppo or STREAM=random runs only that method (two sweeps side by side).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out=results/mujoco
+frames=${FRAMES:-32000}
+stream=${STREAM:-all}
+mkdir -p "$out"
+for seed in 0 1 2; do
+  for env in hopper halfcheetah ant; do
+    for method in maxconddiv random; do
+      [[ "$stream" == all || "$stream" == ppo && "$method" == maxconddiv \
+         || "$stream" == random && "$method" == random ]] || continue
+      run="$out/$env-$method-seed$seed"
+      [[ -f "$run/metrics.json" ]] && continue
+      rm -rf "$run"
+      python -m torchrl_maxconddiv.cli train --env "$env" --method "$method" \
+        --frames "$frames" --seed "$seed" --out "$run" --quiet
+      # keep only the final policy (~0.3 MB; none for random), for `evaluate`
+      if [[ -d "$run/checkpoints" ]]; then
+        rm -f "$run"/checkpoints/frames_*.pt
+        find "$run/checkpoints" -name 'policy_frames_*.pt' | sort | head -n -1 | xargs -r rm -f
+      fi
+    done
+  done
+done
+if [[ "$stream" == all ]]; then
+  python scripts/summarize.py "$out" "bash scripts/mujoco.sh (FRAMES=$frames)" \
+    --note "PPO (Table 3) vs uniform random actions, $frames frames per run (the paper: 1,000,000), 10,000-step evaluation."
+fi
