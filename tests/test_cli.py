@@ -212,6 +212,36 @@ class TestEvaluateAndPlot:
         assert main([*argv, "--exploration", "deterministic"]) == 0
         assert (tiny_run / "evaluations" / "seed5-steps50" / "metrics.json").is_file()
 
+    def test_evaluate_a_run_with_only_its_final_policy(self, tiny_run, tmp_path):
+        import shutil
+
+        kept = tmp_path / "kept"
+        shutil.copytree(tiny_run, kept)
+        for path in (kept / "checkpoints").glob("frames_*.pt"):
+            path.unlink()  # what scripts/maze.sh and mujoco.sh keep
+        argv = ["evaluate", str(kept), "--eval-steps", "50", "--seed", "5"]
+        assert main([*argv, "--out", str(tmp_path / "eval")]) == 0
+        full = tmp_path / "full"
+        assert (
+            main(
+                [
+                    "evaluate",
+                    str(tiny_run),
+                    "--eval-steps",
+                    "50",
+                    "--seed",
+                    "5",
+                    "--out",
+                    str(full),
+                ]
+            )
+            == 0
+        )
+        one = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+        two = json.loads((full / "metrics.json").read_text())
+        assert "policy_frames_" in one["checkpoint"]
+        assert one["visited_cells"] == two["visited_cells"]  # the same policy
+
     def test_plot_one_and_two_runs(self, tiny_run, tmp_path, capsys):
         assert main(["plot", str(tiny_run), "--out", str(tmp_path)]) == 0
         assert (tmp_path / "learning_curves.png").stat().st_size > 0

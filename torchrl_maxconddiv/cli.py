@@ -466,7 +466,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         _fail("evaluate", f"argument --checkpoint: {args.checkpoint} does not exist")
     config = config_from_dict(folder.read_config())
     if config.algorithm != "random" and (
-        args.checkpoint is None and folder.latest_checkpoint() is None
+        args.checkpoint is None and folder.latest_policy() is None
     ):
         _fail("evaluate", f"argument RUN: {args.run} holds no checkpoint")
     steps = args.eval_steps or config.eval_steps
@@ -488,7 +488,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     save_episodes(episodes, Path(out) / EVAL_STATES)
     result = {
         "run": str(folder.path),
-        "checkpoint": str(args.checkpoint or folder.latest_checkpoint() or ""),
+        "checkpoint": str(args.checkpoint or folder.latest_policy() or ""),
         "env": config.env,
         "method": config.method,
         "eval_steps": steps,

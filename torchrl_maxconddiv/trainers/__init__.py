@@ -162,13 +162,14 @@ def load_policy(
     """The config of a run folder and its policy at ``checkpoint`` (default: latest).
 
     ``checkpoint`` is a file of ``checkpoints/`` (a full checkpoint or a
-    ``policy_frames_*.pt`` snapshot). The random baseline's policy is ``None``.
+    ``policy_frames_*.pt`` snapshot; default: the latest full checkpoint, else
+    the latest snapshot). The random baseline's policy is ``None``.
     """
     folder = RunFolder(run)
     config = config_from_dict(folder.read_config())
     if config.algorithm == "random":
         return config, None
-    path = Path(checkpoint) if checkpoint is not None else folder.latest_checkpoint()
+    path = Path(checkpoint) if checkpoint is not None else folder.latest_policy()
     if path is None:
         raise FileNotFoundError(f"{folder.path} holds no checkpoint.")
     state = load_checkpoint(path) if path.name.startswith("frames_") else None

@@ -612,6 +612,15 @@ class RunFolder:
         paths = self.checkpoint_paths()
         return paths[-1] if paths else None
 
+    def latest_policy(self) -> Path | None:
+        """The latest full checkpoint, else the latest ``policy_frames_*.pt``
+        (a results folder keeps only the final policy)."""
+        latest = self.latest_checkpoint()
+        if latest is not None or not self.checkpoints.is_dir():
+            return latest
+        policies = sorted(self.checkpoints.glob("policy_frames_*.pt"))
+        return policies[-1] if policies else None
+
     def read_config(self) -> dict[str, Any]:
         return json.loads((self.path / self.CONFIG).read_text())
 
