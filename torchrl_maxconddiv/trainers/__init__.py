@@ -195,11 +195,17 @@ def evaluate_run(
 ) -> tuple[dict[str, Any], list]:
     """Evaluates a run's policy again (other steps, seed or exploration mode).
 
+    Runs with ``config.threads`` torch threads, as training does.
     Returns the metrics (as in ``metrics.json``) and the episodes' states.
     """
     config, policy = load_policy(run, checkpoint)
     if exploration is not None:
         config.eval_exploration = exploration
     steps = config.eval_steps if steps is None else steps
-    metrics, episodes = evaluate_policy(config, policy, steps, seed=seed)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        metrics, episodes = evaluate_policy(config, policy, steps, seed=seed)
+    finally:
+        torch.set_num_threads(threads)
     return metrics, episodes
