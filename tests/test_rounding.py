@@ -50,7 +50,7 @@ class TestRoundTransform:
         )
         env.rollout(4)
         assert transform._window_len.item() == 4
-        assert is_rounded(transform._window[:4])  # ring slots 0-3 (start = 0)
+        assert is_rounded(transform._window[:, :4])  # ring slots 0-3 (start = 0)
 
     def test_batched_env_check(self):
         env = TransformedEnv(SerialEnv(2, [DriftEnv, DriftEnv]), RoundTransform(2))

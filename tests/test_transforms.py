@@ -340,7 +340,7 @@ class TestMaxCondDivTransform:
         for _ in range(5):
             td = env.rand_step(td)["next"].exclude("intrinsic_reward", "reward")
         state = env.transform.state_dict()
-        assert state["_window"].shape == (2 * TAU, 3 + 2 + 3)
+        assert state["_window"].shape == (3 + 2 + 3, 2 * TAU)
         restored = MaxCondDivTransform(TAU, SIGMA)
         restored.load_state_dict(state)
         torch.testing.assert_close(restored._window, env.transform._window)

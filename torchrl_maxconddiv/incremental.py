@@ -55,8 +55,9 @@ class SlidingState(NamedTuple):
     """Ring-buffer windows and row sums of ``N`` envs.
 
     Attributes:
-        window: ``[N, W, d]`` transitions ``concat(s_t, a_t, s_{t+1})`` minus
-            ``anchor``, in ring order.
+        window: ``[N, d, W]`` transitions ``concat(s_t, a_t, s_{t+1})`` minus
+            ``anchor``, one column per ring slot (coordinate-major, so that a
+            kernel row is a sweep over contiguous memory).
         anchor: ``[N, d]`` the first transition of each env's current episode.
         sqnorm: ``[N, 2, W]`` squared norms of each slot's x part and y part.
         start: ``[N]`` slot of the oldest transition.
@@ -86,7 +87,7 @@ def init_state(
 ) -> SlidingState:
     """Empty windows of ``width`` transitions of size ``dim`` for ``n_envs`` envs."""
     return SlidingState(
-        window=torch.zeros(n_envs, width, dim, dtype=dtype, device=device),
+        window=torch.zeros(n_envs, dim, width, dtype=dtype, device=device),
         anchor=torch.zeros(n_envs, dim, dtype=dtype, device=device),
         sqnorm=torch.zeros(n_envs, 2, width, dtype=dtype, device=device),
         start=torch.zeros(n_envs, dtype=torch.long, device=device),
@@ -99,16 +100,21 @@ def init_state(
 
 def window_view(state: SlidingState) -> tuple[Tensor, Tensor]:
     """The windows oldest-first, ``[N, W, d]``, and their lengths (left-aligned)."""
-    width = state.window.shape[1]
+    dim, width = state.window.shape[1:]
     slots = (
         state.start[:, None] + torch.arange(width, device=state.start.device)
     ) % width
-    index = slots[..., None].expand(-1, -1, state.window.shape[-1])
-    return state.window.gather(1, index) + state.anchor[:, None], state.length
+    index = slots[:, None].expand(-1, dim, -1)
+    return state.window.gather(2, index).mT + state.anchor[:, None], state.length
 
 
-def end_episodes(state: SlidingState, done: Tensor) -> SlidingState:
+def end_episodes(
+    state: SlidingState, done: Tensor, *, inplace: bool = False
+) -> SlidingState:
     """Empties the windows of the envs flagged in ``done`` (``[N]`` bool)."""
+    if inplace:
+        state.length.masked_fill_(done, 0)
+        return state
     return state._replace(
         length=torch.where(done, torch.zeros_like(state.length), state.length)
     )
@@ -142,7 +148,7 @@ def _log_kernels(
     n_q = queries.shape[1]
     is_x = torch.arange(queries.shape[-1], device=queries.device) < x_dim
     split = torch.cat([queries * is_x, queries * ~is_x], 1)  # [N, 2q, d]
-    dots = torch.bmm(split, window.mT)  # [N, 2q, W]: x parts, then y parts
+    dots = torch.bmm(split, window)  # [N, 2q, W]: x parts, then y parts
     norms = query_norms.transpose(1, 2).reshape(-1, 2 * n_q, 1)
     sq = (norms + sqnorm.repeat_interleave(n_q, 1) - 2 * dots).clamp_min(0.0)
     log_k = sq[:, :n_q].mul(-0.5 / sigma**2)
@@ -192,6 +198,7 @@ def step(
     step_mask: Tensor | None = None,
     rtol: float = 1e-9,
     inplace: bool = False,
+    backend: str = "auto",
 ) -> tuple[SlidingState, Tensor]:
     """Append ``z`` (``[N, d]``) to every window and return the new CCSD of each.
 
@@ -204,16 +211,33 @@ def step(
         rtol: a row's sums are recomputed exactly once the running bound on
             their rounding error exceeds ``rtol`` times their value (cancellation
             when dominant terms leave). ``rtol=inf`` disables it (for tests).
-        inplace: write the new transition into ``state.window`` and
-            ``state.sqnorm`` in place (saves a copy per step) instead of into
-            new tensors.
+        inplace: update the state's tensors in place (saves copies per step)
+            instead of returning new ones.
+        backend: ``"torch"`` (tensor ops, any device, traceable by
+            :func:`torch.compile`), ``"cpu_kernel"`` (one compiled loop,
+            :mod:`torchrl_maxconddiv._cpu_kernel`; float64 CPU states only) or
+            ``"auto"``: the kernel where it applies, else torch. Both give the
+            same rewards and states (within rounding) and continue each
+            other's windows.
 
     Returns:
         ``(new_state, reward)``, reward ``[N]`` in the state's dtype.
     """
+    if backend not in ("auto", "torch", "cpu_kernel"):
+        raise ValueError(
+            f"backend must be 'auto', 'torch' or 'cpu_kernel', got {backend!r}."
+        )
+    kernel_ok = _kernel_applies(state)
+    if backend == "cpu_kernel" and not kernel_ok:
+        raise ValueError(
+            "backend='cpu_kernel' needs a float64 state on the CPU "
+            f"(got {state.window.dtype} on {state.window.device})."
+        )
+    if kernel_ok and backend != "torch" and not torch.compiler.is_compiling():
+        return _kernel_step(state, z, x_dim, sigma, sigma_y, step_mask, rtol, inplace)
     window, anchor, sqnorm, start, length, mant, scale, err = state
     eps = torch.finfo(window.dtype).eps
-    n_envs, width, dim = window.shape
+    n_envs, dim, width = window.shape
     z = z.to(window.dtype)
     if step_mask is None:
         active = torch.ones(n_envs, dtype=torch.bool, device=window.device)
@@ -234,7 +258,7 @@ def step(
 
     old = torch.stack([start, slot_m], 1)  # [N, 2]
     queries = torch.cat(
-        [window.gather(1, old[..., None].expand(-1, -1, dim)), z_c[:, None]], 1
+        [window.gather(2, old[:, None].expand(-1, dim, -1)).mT, z_c[:, None]], 1
     )
     query_norms = torch.cat(
         [sqnorm.gather(2, old[:, None].expand(-1, 2, -1)).mT, z_norms[:, None]], 1
@@ -296,9 +320,9 @@ def step(
     if not inplace:
         window, sqnorm = window.clone(), sqnorm.clone()
     row_p = slot_p[:, None, None]
-    kept = window.gather(1, row_p.expand(-1, 1, dim))[:, 0]
+    kept = window.gather(2, row_p.expand(-1, dim, 1))[..., 0]
     window.scatter_(
-        1, row_p.expand(-1, 1, dim), torch.where(active[:, None], z_c, kept)[:, None]
+        2, row_p.expand(-1, dim, 1), torch.where(active[:, None], z_c, kept)[..., None]
     )
     kept = sqnorm.gather(2, row_p.expand(-1, 2, 1))[..., 0]
     sqnorm.scatter_(
@@ -320,7 +344,7 @@ def step(
         # (envs with fewer repeat a row: recomputing it twice is harmless).
         rows = torch.sort(stale.long(), dim=-1, descending=True, stable=True).indices
         rows = rows[:, :n_stale]  # stale rows first, then valid ones
-        queries = window.gather(1, rows[..., None].expand(-1, -1, dim))
+        queries = window.gather(2, rows[:, None].expand(-1, dim, -1)).mT
         q_norms = sqnorm.gather(2, rows[:, None].expand(-1, 2, -1)).mT
         rk, rkl = _log_kernels(window, sqnorm, queries, q_norms, x_dim, sigma, sigma_y)
         self_r = slots == rows[..., None]  # [N, R, W]
@@ -348,3 +372,45 @@ def step(
     mant_state = (mant, scale, torch.where(valid[:, None, :], err, zero))
     new_state = SlidingState(window, anchor, sqnorm, start_1, length_2, *mant_state)
     return new_state, reward
+
+
+def _kernel_applies(state: SlidingState) -> bool:
+    return (
+        state.window.device.type == "cpu"
+        and state.window.dtype == torch.float64
+        and not any(t.requires_grad for t in state)
+    )
+
+
+def _kernel_step(state, z, x_dim, sigma, sigma_y, step_mask, rtol, inplace):
+    from torchrl_maxconddiv import _cpu_kernel
+
+    if not inplace:
+        state = SlidingState(*(t.clone() for t in state))
+    n_envs = state.window.shape[0]
+    if step_mask is None:
+        active = torch.ones(n_envs, dtype=torch.bool)
+    else:
+        active = step_mask.to(device="cpu", dtype=torch.bool).reshape(n_envs)
+    z = z.detach().to(device="cpu", dtype=torch.float64).reshape(n_envs, -1)
+    reward = torch.empty(n_envs, dtype=torch.float64)
+    refreshed = torch.empty(n_envs, dtype=torch.int64)
+    args = (
+        *(t.numpy() for t in state),  # views: the kernel writes the state in place
+        z.contiguous().numpy(),
+        active.numpy(),
+        int(x_dim),
+        float(sigma),
+        float(sigma_y),
+        float(rtol),
+        reward.numpy(),
+        refreshed.numpy(),
+    )
+    # as many threads as torch's intra-op setting, one chunk of envs each
+    threads = min(torch.get_num_threads(), n_envs, _cpu_kernel.max_threads())
+    if threads > 1:
+        _cpu_kernel.set_threads(threads)
+        _cpu_kernel.step_kernel_parallel(*args, threads)
+    else:
+        _cpu_kernel.step_kernel(*args)
+    return state, reward

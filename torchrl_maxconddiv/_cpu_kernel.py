@@ -1,0 +1,539 @@
+r"""The incremental step of :mod:`torchrl_maxconddiv.incremental` as one CPU kernel.
+
+Same state, same semantics and the same error control as
+:func:`torchrl_maxconddiv.incremental.step`, written as loops that numba compiles:
+the torch version is ~440 small tensor kernels per step, bound by dispatch
+overhead on a CPU; this is one call whose cost is the arithmetic, O(2 tau d) per
+env and step (three kernel rows, the update of every row's four sums, the
+divergence).
+
+Two differences in *how*, none in *what*:
+
+- Squared distances are summed from coordinate differences (no norm expansion),
+  on the same anchored window.
+- A sum whose log scale is exactly ``0.0`` is held as a plain float (``mant`` is
+  the sum): its terms ``exp(l)`` are then shared by the components that add or
+  subtract the same kernel value, so a step costs six exponentials per row
+  instead of eight with rescaling. Exact (re)computations put a sum on scale 0
+  when it is at least ``exp(LINEAR_MIN)``, else on its log scale (the far-apart
+  case: cross sums below ``exp(-1250)`` stay exact); a plain sum that cancels
+  below ``exp(LINEAR_MIN)`` is refreshed like any sum whose error bound grew.
+  Both kinds of sum are valid states for the torch step as well: the two
+  implementations can continue each other's windows.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numba import njit, prange, uintp
+
+# A plain (scale 0) sum stays at or above exp(LINEAR_MIN): products of two such
+# sums cannot underflow, and terms below exp(EXP_MIN) are negligible against it.
+LINEAR_MIN = -600.0
+_LINEAR_TINY = math.exp(LINEAR_MIN)
+EXP_MIN = -700.0  # as functional.EXP_MIN
+_EPS = float(np.finfo(np.float64).eps)
+_TINY = float(np.finfo(np.float64).tiny)
+FLOOR = float(np.finfo(np.float64).min) / 64  # as incremental._floor(float64)
+
+# Only the distance loops are re-associated (vectorised sums of squares).
+_FAST = {"reassoc", "contract", "nsz"}
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _exp(value):
+    return math.exp(value) if value > EXP_MIN else 0.0
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _slot(first, age, width):
+    """Ring slot of ``age`` in a window whose oldest is at ``first``, unsigned.
+
+    (Unsigned indices spare numba's negative-index wraparound in hot loops.)
+    """
+    i = uintp(first) + uintp(age)
+    return i - uintp(width) if i >= uintp(width) else i
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _ranges(first, a_lo, a_hi, width):
+    """The slots of ages ``a_lo..a_hi-1``: two unsigned ranges (the 2nd maybe empty)."""
+    lo = _slot(first, a_lo, width)
+    n = uintp(a_hi - a_lo)
+    end = lo + n
+    if end <= uintp(width):
+        return ((lo, end), (uintp(0), uintp(0)))
+    return ((lo, uintp(width)), (uintp(0), end - uintp(width)))
+
+
+# exp(r) on |r| <= ln(2) / 2: Taylor to degree 12 (remainder < 2e-16 relative)
+_TAYLOR = tuple(1.0 / math.factorial(k) for k in range(12, -1, -1))
+_LOG2E = 1.4426950408889634
+_LN2_HI = 0.6931471803691238  # fdlibm's split of ln 2: k * _LN2_HI is exact
+_LN2_LO = 1.9082149292705877e-10
+
+
+@njit(cache=True, error_model="numpy", fastmath={"contract"})
+def _vexp(x, out, bits, lo, hi):
+    """``out[lo:hi] = exp(x[lo:hi])``, 0 at or below EXP_MIN; vectorised (1.5 ulp).
+
+    Cody-Waite reduction ``x = k ln 2 + r`` and a polynomial in ``r``;
+    ``2^k`` is built in the exponent bits of ``bits`` (int64 scratch).
+    """
+    scale = bits.view(np.float64)
+    for i in range(uintp(lo), uintp(hi)):  # unsigned: no wraparound, vectorised
+        v = max(x[i], EXP_MIN)
+        k = math.floor(v * _LOG2E + 0.5)
+        r = (v - k * _LN2_HI) - k * _LN2_LO
+        p = _TAYLOR[0]
+        for c in _TAYLOR[1:]:
+            p = p * r + c
+        bits[i] = (np.int64(k) + 1023) << 52
+        out[i] = p
+    for i in range(uintp(lo), uintp(hi)):
+        out[i] = out[i] * scale[i] if x[i] > EXP_MIN else 0.0
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FAST)
+def _sqdist3(window, queries, lo, hi, x_dim, out):
+    """Squared x and y distances of 3 queries to the window slots ``lo..hi-1``.
+
+    ``window`` is ``[d, W]``, ``queries`` ``[3, d]``; ``out[2 r]`` and
+    ``out[2 r + 1]`` get query ``r``'s x and y parts. One sweep over the slots
+    per coordinate, for all three queries.
+    """
+    # Unsigned indices: numba then drops its negative-index wraparound, which
+    # would keep LLVM from vectorising these loops (4x slower, measured).
+    ulo, uhi = uintp(lo), uintp(hi)
+    for r in range(6):
+        for j in range(ulo, uhi):
+            out[r, j] = 0.0
+    for k in range(uintp(window.shape[0])):
+        part = uintp(0) if k < x_dim else uintp(1)
+        q0, q1, q2 = queries[0, k], queries[1, k], queries[2, k]
+        for j in range(ulo, uhi):
+            w = window[k, j]
+            t0, t1, t2 = w - q0, w - q1, w - q2
+            out[part, j] += t0 * t0
+            out[uintp(2) + part, j] += t1 * t1
+            out[uintp(4) + part, j] += t2 * t2
+
+
+@njit(cache=True, error_model="numpy")
+def _kernel_rows(
+    window, queries, s1, n, x_dim, cx, cy, sq, log_k, log_kl, e_k, e_kl, bits
+):
+    """log K, log KL and their exps, ``[3, W]``, of 3 queries over ages ``< n``.
+
+    Ages ``0..n-1`` are the slots ``s1, s1 + 1, ...`` (mod W): one or two ranges.
+    """
+    width = window.shape[1]
+    for lo, hi in ((s1, min(s1 + n, width)), (0, max(s1 + n - width, 0))):
+        if hi <= lo:
+            continue
+        _sqdist3(window, queries, lo, hi, x_dim, sq)
+        for r in range(uintp(3)):
+            for j in range(uintp(lo), uintp(hi)):
+                log_k[r, j] = -cx * sq[2 * r, j]
+                log_kl[r, j] = log_k[r, j] - cy * sq[2 * r + 1, j]
+            _vexp(log_k[r], e_k[r], bits, lo, hi)
+            _vexp(log_kl[r], e_kl[r], bits, lo, hi)
+
+
+@njit(cache=True, error_model="numpy")
+def _lse(values, lo, hi):
+    top = -np.inf
+    for a in range(lo, hi):
+        top = max(top, values[a])
+    acc = 0.0
+    for a in range(lo, hi):
+        acc += _exp(values[a] - top)
+    return top + math.log(acc)
+
+
+@njit(cache=True, error_model="numpy")
+def _exact_sums(
+    log_k, log_kl, e_k, e_kl, s1, n_valid, n_former, mant, scale, err, j, halves=3
+):
+    """Row ``j``'s sums A^F, B^F (``halves & 1``), A^C, B^C (``& 2``), exactly.
+
+    ``log_*`` and ``e_* = exp(log_*)`` by slot; ages ``0..n_valid-1`` (slots
+    from ``s1``, mod W) are valid, the first ``n_former`` of them the former half.
+    """
+    width = log_k.shape[0]
+    for c in range(4):
+        if not halves & (1 << (c % 2)):
+            continue
+        logs = log_k if c < 2 else log_kl
+        exps = e_k if c < 2 else e_kl
+        a_lo, a_hi = (0, n_former) if c % 2 == 0 else (n_former, n_valid)
+        if a_hi == a_lo:  # an empty half
+            mant[c, j], scale[c, j], err[c, j] = 0.0, FLOOR, 0.0
+            continue
+        lin = 0.0
+        for lo, hi in _ranges(s1, a_lo, a_hi, width):
+            for i in range(lo, hi):
+                lin += exps[i]
+        if lin >= _LINEAR_TINY:
+            mant[c, j], scale[c, j], err[c, j] = lin, 0.0, 8 * _EPS * lin
+            continue
+        top = -np.inf  # far apart: the sum in the log domain
+        for lo, hi in _ranges(s1, a_lo, a_hi, width):
+            for i in range(lo, hi):
+                top = max(top, logs[i])
+        acc = 0.0
+        for lo, hi in _ranges(s1, a_lo, a_hi, width):
+            for i in range(lo, hi):
+                acc += _exp(logs[i] - top)
+        mant[c, j], scale[c, j], err[c, j] = 1.0, top + math.log(acc), 8 * _EPS
+
+
+@njit(cache=True, error_model="numpy")
+def _update(mant, scale, err, c, j, on_sub, l_sub, e_sub, on_add, l_add, e_add, eps_t):
+    """Sum ``c`` of row ``j``: minus ``exp(l_sub)``, then plus ``exp(l_add)``.
+
+    ``e_*`` is ``exp(l_*)`` (0 below EXP_MIN), used as is by plain sums.
+    """
+    sc = scale[c, j]
+    m = mant[c, j]
+    er = err[c, j]
+    if sc == 0.0:
+        if on_sub:
+            m -= e_sub
+            er += eps_t * e_sub + _EPS * abs(m)
+        if on_add:
+            m += e_add
+            er += eps_t * e_add + _EPS * m
+    else:
+        if on_sub:
+            t = _exp(l_sub - sc)
+            m -= t
+            er += eps_t * t + _EPS * abs(m)
+        if on_add:
+            if l_add <= sc:
+                t = _exp(l_add - sc)
+                m += t
+            else:
+                r = _exp(sc - l_add)
+                t = 1.0
+                m = m * r + t
+                er *= r
+                sc = l_add
+            er += eps_t * t + _EPS * m
+    mant[c, j] = m
+    scale[c, j] = sc
+    err[c, j] = er
+
+
+@njit(cache=True, error_model="numpy")
+def _term(ms, sc, b, a1, a2, j):
+    """log(B / (A1 A2)) of row ``j``'s sums (any scales)."""
+    return (
+        math.log(max(ms[b, j], _TINY))
+        - math.log(max(ms[a1, j], _TINY))
+        - math.log(max(ms[a2, j], _TINY))
+        + (sc[b, j] - sc[a1, j] - sc[a2, j])
+    )
+
+
+@njit(cache=True, error_model="numpy")
+def _step_envs(
+    window,
+    anchor,
+    sqnorm,
+    start,
+    length,
+    mant,
+    scale,
+    err,
+    z,
+    active,
+    x_dim,
+    sigma,
+    sigma_y,
+    rtol,
+    reward,
+    refreshed,
+    env_lo,
+    env_hi,
+):
+    """:func:`step_kernel` for envs ``env_lo..env_hi-1``, with its own scratch."""
+    dim, width = window.shape[1:]
+    cx = 0.5 / (sigma * sigma)
+    cy = 0.5 / (sigma_y * sigma_y)
+    # scratch, by slot: kernel rows of o, m, p (then of refreshed rows)
+    sq = np.empty((6, width))
+    log_k = np.empty((3, width))
+    log_kl = np.empty((3, width))
+    e_k = np.empty((3, width))
+    e_kl = np.empty((3, width))
+    bits = np.empty(width, dtype=np.int64)
+    queries = np.empty((3, dim))
+    stale = np.empty(width, dtype=np.int64)
+    stale_halves = np.empty(width, dtype=np.int64)
+    stale_group = np.empty(width, dtype=np.int64)
+    logs = np.empty((4, width + 1))  # reward terms that need the log domain
+    zc = np.empty(dim)
+    for n in range(env_lo, env_hi):
+        reward[n] = 0.0
+        refreshed[n] = 0
+        if not active[n]:
+            continue
+        win, ms, sc, er = window[n], mant[n], scale[n], err[n]
+        L, s = length[n], start[n]
+        full = L == width
+        L1 = L - 1 if full else L  # held once o has left
+        s1 = (s + 1) % width if full else s
+        nf = L // 2 - (1 if full else 0)  # former count once o has left
+        L2 = L1 + 1
+        nf2 = L2 // 2
+        move = nf2 > nf  # m, the oldest of the current half, joins the former
+        slot_o = s
+        slot_m = (s1 + nf) % width
+        slot_p = (s1 + L1) % width
+        if L1 == 0:
+            anchor[n, :] = z[n, :]
+        zx = zy = 0.0
+        for k in range(dim):
+            zc[k] = z[n, k] - anchor[n, k]
+            if k < x_dim:
+                zx += zc[k] * zc[k]
+            else:
+                zy += zc[k] * zc[k]
+        # relative error of one kernel term (the torch step's bound)
+        mx, my = zx, zy
+        for a in range(L):
+            j = _slot(s, a, width)
+            mx = max(mx, sqnorm[n, 0, j])
+            my = max(my, sqnorm[n, 1, j])
+        eps_t = 4 * _EPS * (1.0 + 2 * cx * mx + 2 * cy * my)
+
+        # kernel rows of o (leaving), m (moving C -> F), p (new) over ages < L1
+        for k in range(dim):
+            queries[0, k] = win[k, slot_o] if full else zc[k]
+            queries[1, k] = win[k, slot_m] if move else zc[k]
+            queries[2, k] = zc[k]
+        _kernel_rows(
+            win, queries, s1, L1, x_dim, cx, cy, sq, log_k, log_kl, e_k, e_kl, bits
+        )
+
+        # every remaining row but m: o leaves F, m moves C -> F, p enters C
+        for a in range(L1):
+            j = _slot(s1, a, width)
+            if move and j == slot_m:
+                continue
+            lko, lklo, eko, eklo = log_k[0, j], log_kl[0, j], e_k[0, j], e_kl[0, j]
+            lkm, lklm, ekm, eklm = log_k[1, j], log_kl[1, j], e_k[1, j], e_kl[1, j]
+            lkp, lklp, ekp, eklp = log_k[2, j], log_kl[2, j], e_k[2, j], e_kl[2, j]
+            _update(ms, sc, er, 0, j, full, lko, eko, move, lkm, ekm, eps_t)
+            _update(ms, sc, er, 1, j, move, lkm, ekm, True, lkp, ekp, eps_t)
+            _update(ms, sc, er, 2, j, full, lklo, eklo, move, lklm, eklm, eps_t)
+            _update(ms, sc, er, 3, j, move, lklm, eklm, True, lklp, eklp, eps_t)
+
+        # rows p and m exactly, over the new ages 0..L2-1 (p is age L1): the
+        # kernel rows hold stale values at slot p (o, or nothing), replaced here
+        if move:
+            log_k[1, slot_p], log_kl[1, slot_p] = log_k[2, slot_m], log_kl[2, slot_m]
+            e_k[1, slot_p], e_kl[1, slot_p] = e_k[2, slot_m], e_kl[2, slot_m]
+            log_k[1, slot_m], log_kl[1, slot_m], e_k[1, slot_m], e_kl[1, slot_m] = (
+                0.0,
+                0.0,
+                1.0,
+                1.0,
+            )
+            _exact_sums(
+                log_k[1], log_kl[1], e_k[1], e_kl[1], s1, L2, nf2, ms, sc, er, slot_m
+            )
+        log_k[2, slot_p], log_kl[2, slot_p], e_k[2, slot_p], e_kl[2, slot_p] = (
+            0.0,
+            0.0,
+            1.0,
+            1.0,
+        )
+        _exact_sums(
+            log_k[2], log_kl[2], e_k[2], e_kl[2], s1, L2, nf2, ms, sc, er, slot_p
+        )
+        win[:, slot_p] = zc
+        sqnorm[n, 0, slot_p] = zx
+        sqnorm[n, 1, slot_p] = zy
+
+        # Rows whose error bound grew past rtol (cancellation) are recomputed;
+        # a plain sum that shrank below exp(LINEAR_MIN) takes its log scale.
+        n_stale = 0
+        c_lo, c_step = (0, 1) if nf2 > 0 else (1, 2)  # an empty F needs no sums
+        for a in range(L2):
+            j = _slot(s1, a, width)
+            halves = 0
+            for c in range(c_lo, 4, c_step):
+                if er[c, j] > rtol * ms[c, j]:
+                    halves |= 1 << (c % 2)
+            if halves:
+                stale[n_stale], stale_halves[n_stale] = j, halves
+                n_stale += 1
+                continue
+            for c in range(4):
+                m = ms[c, j]
+                if sc[c, j] == 0.0 and 0.0 < m < _LINEAR_TINY:
+                    ms[c, j], sc[c, j], er[c, j] = 1.0, math.log(m), er[c, j] / m
+        # Recompute them three rows per sweep, over the half their stale sums
+        # need (cancellation hits cross sums: A^C, B^C of F rows and A^F, B^F
+        # of C rows), or the whole window.
+        for halves in (1, 2, 3):
+            group = 0
+            for i in range(n_stale):
+                if stale_halves[i] == halves:
+                    stale_group[group] = stale[i]
+                    group += 1
+            a_lo = nf2 if halves == 2 else 0
+            a_hi = nf2 if halves == 1 else L2
+            lo_slot = s1 + a_lo - (width if s1 + a_lo >= width else 0)
+            for first in range(0, group, 3):
+                for r in range(3):
+                    queries[r, :] = win[:, stale_group[min(first + r, group - 1)]]
+                _kernel_rows(
+                    win,
+                    queries,
+                    lo_slot,
+                    a_hi - a_lo,
+                    x_dim,
+                    cx,
+                    cy,
+                    sq,
+                    log_k,
+                    log_kl,
+                    e_k,
+                    e_kl,
+                    bits,
+                )
+                for r in range(min(3, group - first)):
+                    j = stale_group[first + r]
+                    if halves == 3:  # the row's own slot: K(j, j) = 1
+                        log_k[r, j], log_kl[r, j] = 0.0, 0.0
+                        e_k[r, j], e_kl[r, j] = 1.0, 1.0
+                    _exact_sums(
+                        log_k[r],
+                        log_kl[r],
+                        e_k[r],
+                        e_kl[r],
+                        s1,
+                        L2,
+                        nf2,
+                        ms,
+                        sc,
+                        er,
+                        j,
+                        halves,
+                    )
+        refreshed[n] = n_stale
+        for a in range(L2, width):  # slots outside the window hold nothing
+            j = _slot(s1, a, width)
+            for c in range(4):
+                ms[c, j], sc[c, j], er[c, j] = 0.0, FLOOR, 0.0
+        start[n] = s1
+        length[n] = L2
+        if L2 < 2:
+            continue
+
+        # The divergence (log S_f - log X_fc) + (log S_c - log X_cf): the terms
+        # of plain rows as ratios (A^F >= 1 on F rows, A^C >= 1 on C rows), the
+        # others as logs. Groups: 0 S_f, 1 X_fc (F rows), 2 S_c, 3 X_cf (C rows).
+        lin = np.zeros(4)
+        count = np.zeros(4, dtype=np.int64)
+        for a in range(L2):
+            j = _slot(s1, a, width)
+            g = 0 if a < nf2 else 2
+            own, other = (0, 1) if g == 0 else (1, 0)  # A of its half, the other
+            b_own, b_other = own + 2, other + 2
+            if sc[own, j] == 0.0 and sc[b_own, j] == 0.0:
+                lin[g] += ms[b_own, j] / ms[own, j] / ms[own, j]
+            else:
+                logs[g, count[g]] = _term(ms, sc, b_own, own, own, j)
+                count[g] += 1
+            if sc[own, j] == 0.0 and sc[other, j] == 0.0 and sc[b_other, j] == 0.0:
+                lin[g + 1] += ms[b_other, j] / ms[other, j] / ms[own, j]
+            else:
+                logs[g + 1, count[g + 1]] = _term(ms, sc, b_other, other, own, j)
+                count[g + 1] += 1
+        total = np.empty(4)
+        for g in range(4):
+            if lin[g] > 0.0:
+                logs[g, count[g]] = math.log(lin[g])
+                count[g] += 1
+            total[g] = _lse(logs[g], 0, count[g])
+        reward[n] = (total[0] - total[1]) + (total[2] - total[3])
+
+
+@njit(cache=True, error_model="numpy")
+def step_kernel(
+    window,
+    anchor,
+    sqnorm,
+    start,
+    length,
+    mant,
+    scale,
+    err,
+    z,
+    active,
+    x_dim,
+    sigma,
+    sigma_y,
+    rtol,
+    reward,
+    refreshed,
+):
+    """One step of every env, in place; see :func:`incremental.step`.
+
+    State arrays as :class:`incremental.SlidingState` (float64, int64 for
+    ``start`` and ``length``), ``z`` ``[N, d]`` float64, ``active`` ``[N]``
+    bool. ``reward[n]`` gets the divergence, ``refreshed[n]`` the number of
+    rows recomputed exactly because of their error bound.
+    """
+    _step_envs(
+        window, anchor, sqnorm, start, length, mant, scale, err, z, active,
+        x_dim, sigma, sigma_y, rtol, reward, refreshed, 0, window.shape[0],
+    )  # fmt: skip
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
+def step_kernel_parallel(
+    window,
+    anchor,
+    sqnorm,
+    start,
+    length,
+    mant,
+    scale,
+    err,
+    z,
+    active,
+    x_dim,
+    sigma,
+    sigma_y,
+    rtol,
+    reward,
+    refreshed,
+    n_chunks,
+):
+    """:func:`step_kernel` with the envs split into ``n_chunks`` parallel chunks."""
+    n_envs = window.shape[0]
+    for c in prange(n_chunks):
+        _step_envs(
+            window, anchor, sqnorm, start, length, mant, scale, err, z, active,
+            x_dim, sigma, sigma_y, rtol, reward, refreshed,
+            c * n_envs // n_chunks, (c + 1) * n_envs // n_chunks,
+        )  # fmt: skip
+
+
+def max_threads() -> int:
+    """Threads numba may use (``NUMBA_NUM_THREADS``, the cores by default)."""
+    return numba.config.NUMBA_NUM_THREADS
+
+
+def set_threads(n: int) -> None:
+    """Threads of :func:`step_kernel_parallel` from now on (a numba setting)."""
+    if numba.get_num_threads() != n:
+        numba.set_num_threads(n)
