@@ -66,37 +66,49 @@ def incremental_rewards(z, done, x_dim, width, sigma, sigma_y, **kwargs):
     return torch.stack(rewards, 1)
 
 
+BACKENDS = ["torch", "cpu_kernel"]
+
+
+@pytest.fixture(params=BACKENDS)
+def backend(request):
+    return request.param
+
+
 class TestIncremental:
     @pytest.mark.parametrize(
         "n_envs, width, ds, da, sigma, sigma_y",
         [(3, 8, 3, 2, 1.0, 1.0), (2, 20, 2, 1, 0.5, 2.0), (4, 7, 5, 3, 2.0, 0.7)],
     )
     def test_matches_exact_with_resets_and_far_jumps(
-        self, n_envs, width, ds, da, sigma, sigma_y
+        self, n_envs, width, ds, da, sigma, sigma_y, backend
     ):
         z, done = random_rollout(
             n_envs, 250, ds, da, seed=width, scale=sigma, p_done=0.05, p_jump=0.03
         )
         x_dim = ds + da
         expected = exact_rewards(z, done, x_dim, width, sigma, sigma_y)
-        got = incremental_rewards(z, done, x_dim, width, sigma, sigma_y)
+        got = incremental_rewards(
+            z, done, x_dim, width, sigma, sigma_y, backend=backend
+        )
         assert done.sum() > 5 and (expected.abs() > 100).any()  # resets, far halves
         torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-9)
 
-    def test_refresh_is_what_keeps_it_exact(self):
+    def test_refresh_is_what_keeps_it_exact(self, backend):
         z, done = random_rollout(2, 200, 3, 2, seed=1, p_jump=0.05)
         expected = exact_rewards(z, done, 5, 10, 1.0, 1.0)
-        good = incremental_rewards(z, done, 5, 10, 1.0, 1.0)
-        bad = incremental_rewards(z, done, 5, 10, 1.0, 1.0, rtol=float("inf"))
+        good = incremental_rewards(z, done, 5, 10, 1.0, 1.0, backend=backend)
+        bad = incremental_rewards(
+            z, done, 5, 10, 1.0, 1.0, rtol=float("inf"), backend=backend
+        )
         torch.testing.assert_close(good, expected, rtol=1e-6, atol=1e-9)
         close = torch.isclose(bad, expected, rtol=1e-4, atol=1e-6)
         assert not close.all()  # without refreshes, cancellation breaks it
 
-    def test_float32_inputs_accumulate_in_float64(self):
+    def test_float32_inputs_accumulate_in_float64(self, backend):
         z, done = random_rollout(2, 120, 3, 2, seed=3)
         z32 = z.float()
         expected = exact_rewards(z32.double(), done, 5, 12, 1.0, 1.0)
-        got = incremental_rewards(z32, done, 5, 12, 1.0, 1.0)
+        got = incremental_rewards(z32, done, 5, 12, 1.0, 1.0, backend=backend)
         assert got.dtype == torch.float64
         torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-9)
 
@@ -106,21 +118,29 @@ class TestIncremental:
         n_envs=st.integers(1, 3),
         steps=st.integers(1, 40),
         p_done=st.floats(0.0, 0.5),
+        scale=st.sampled_from([0.3, 1.0, 8.0]),
+        backend=st.sampled_from(BACKENDS),
         seed=st.integers(0, 2**16),
     )
-    def test_property_matches_exact(self, width, n_envs, steps, p_done, seed):
-        z, done = random_rollout(n_envs, steps, 2, 1, seed=seed, p_done=p_done)
+    def test_property_matches_exact(
+        self, width, n_envs, steps, p_done, scale, backend, seed
+    ):
+        z, done = random_rollout(
+            n_envs, steps, 2, 1, seed=seed, p_done=p_done, scale=scale
+        )
         expected = exact_rewards(z, done, 3, width, 1.0, 1.0)
-        got = incremental_rewards(z, done, 3, width, 1.0, 1.0)
+        got = incremental_rewards(z, done, 3, width, 1.0, 1.0, backend=backend)
         torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-9)
 
-    def test_step_mask_leaves_other_envs_untouched(self):
+    def test_step_mask_leaves_other_envs_untouched(self, backend):
         z, _ = random_rollout(2, 6, 3, 2, seed=4)
         state = inc.init_state(2, 4, z.shape[-1])
         for t in range(5):
-            state, _ = inc.step(state, z[:, t], 5, 1.0, 1.0)
+            state, _ = inc.step(state, z[:, t], 5, 1.0, 1.0, backend=backend)
         mask = torch.tensor([True, False])
-        new, reward = inc.step(state, z[:, 5], 5, 1.0, 1.0, step_mask=mask)
+        new, reward = inc.step(
+            state, z[:, 5], 5, 1.0, 1.0, step_mask=mask, backend=backend
+        )
         assert reward[1] == 0 and reward[0] != 0
         for before, after in zip(state, new, strict=True):
             torch.testing.assert_close(after[1], before[1])
@@ -133,7 +153,7 @@ class TestIncremental:
             assert per_env == width * 40 + 14 * width + 40 + 2
 
     @pytest.mark.slow
-    def test_100k_env_steps_with_resets(self):
+    def test_100k_env_steps_with_resets(self, backend):
         """Over 5 envs x 20k steps, within relative 1e-4 of the exact estimator.
 
         The exact reference here is the batched masked estimator, itself tested
@@ -142,7 +162,7 @@ class TestIncremental:
         """
         z, done = random_rollout(5, 20_000, 2, 1, seed=5, p_done=0.002)
         x_dim, width = 3, 16
-        got = incremental_rewards(z, done, x_dim, width, 1.0, 1.0)
+        got = incremental_rewards(z, done, x_dim, width, 1.0, 1.0, backend=backend)
         expected, _ = trajectory_ccsd(z, done, x_dim, width // 2, 1.0, max_windows=4096)
         torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-8)
 
@@ -152,3 +172,112 @@ class TestIncremental:
         got = incremental_rewards(z.to(device), done.to(device), 5, 8, 1.0, 1.0)
         assert got.device.type == device
         torch.testing.assert_close(got.cpu(), expected, rtol=1e-6, atol=1e-9)
+
+
+class TestCpuKernel:
+    """What is particular to the compiled CPU step (the default on CPU)."""
+
+    def test_auto_picks_the_kernel_on_cpu_float64(self, monkeypatch):
+        from torchrl_maxconddiv import _cpu_kernel
+
+        calls = []
+        original = _cpu_kernel.step_kernel
+        monkeypatch.setattr(
+            _cpu_kernel,
+            "step_kernel",
+            lambda *a: calls.append(1) or original(*a),
+        )
+        z, _ = random_rollout(1, 3, 2, 1, seed=0)
+        state = inc.init_state(1, 4, z.shape[-1])
+        inc.step(state, z[:, 0], 3, 1.0, 1.0)
+        inc.step(state, z[:, 1], 3, 1.0, 1.0, backend="torch")
+        inc.step(inc.init_state(1, 4, 5, dtype=torch.float32), z[:, 0], 3, 1.0, 1.0)
+        assert calls == [1]  # float32 states take the torch path
+
+    def test_longer_window_many_dims(self):
+        # closer to the paper's MuJoCo shapes: 2 tau = 64, d = 9 + 7
+        z, done = random_rollout(2, 400, 7, 2, seed=11, p_done=0.004, p_jump=0.01)
+        expected = exact_rewards(z, done, 9, 64, 1.5, 0.8)
+        got = incremental_rewards(z, done, 9, 64, 1.5, 0.8, backend="cpu_kernel")
+        assert (expected.abs() > 100).any()
+        torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-9)
+
+    def test_parallel_chunks_equal_serial(self):
+        z, done = random_rollout(5, 150, 3, 2, seed=12, p_done=0.03, p_jump=0.03)
+        threads = torch.get_num_threads()
+        try:
+            torch.set_num_threads(1)
+            serial = incremental_rewards(z, done, 5, 12, 1.0, 1.0)
+            torch.set_num_threads(2)
+            parallel = incremental_rewards(z, done, 5, 12, 1.0, 1.0)
+        finally:
+            torch.set_num_threads(threads)
+        assert torch.equal(serial, parallel)  # same arithmetic per env
+
+    def test_backends_continue_each_other(self):
+        z, done = random_rollout(3, 200, 3, 2, seed=13, p_done=0.03, p_jump=0.05)
+        expected = exact_rewards(z, done, 5, 10, 1.0, 2.0)
+        state = inc.init_state(3, 10, z.shape[-1])
+        rewards = []
+        for t in range(z.shape[1]):
+            backend = BACKENDS[(t // 7) % 2]  # switch every 7 steps
+            state, r = inc.step(state, z[:, t], 5, 1.0, 2.0, backend=backend)
+            state = inc.end_episodes(state, done[:, t])
+            rewards.append(r)
+        torch.testing.assert_close(
+            torch.stack(rewards, 1), expected, rtol=1e-6, atol=1e-9
+        )
+
+    def test_inplace_updates_the_given_tensors(self):
+        z, _ = random_rollout(2, 3, 2, 1, seed=14)
+        state = inc.init_state(2, 4, z.shape[-1])
+        kept = state.window.clone()
+        for t in range(2):  # the first transition is the anchor: stored as 0
+            new, _ = inc.step(state, z[:, t], 3, 1.0, 1.0, inplace=True)
+            assert all(a is b for a, b in zip(new, state, strict=True))
+        assert not torch.equal(state.window, kept) and state.length.tolist() == [2, 2]
+        other, _ = inc.step(new, z[:, 2], 3, 1.0, 1.0)  # not in place
+        assert other.window is not new.window and new.length.tolist() == [2, 2]
+
+    @settings(max_examples=40, deadline=None)
+    @given(
+        values=st.lists(st.floats(-699.99, 0.0), min_size=1, max_size=70),
+        seed=st.integers(0, 2**16),
+    )
+    def test_vexp_within_two_ulp(self, values, seed):
+        import math
+
+        import numpy as np
+
+        from torchrl_maxconddiv._cpu_kernel import _vexp
+
+        rng = np.random.default_rng(seed)
+        x = np.concatenate([values, -rng.random(200) * 699.9])
+        out = np.empty_like(x)
+        _vexp(x, out, np.empty(len(x), dtype=np.int64), 0, len(x))
+        reference = np.array([math.exp(v) for v in x.tolist()])
+        assert np.all(np.abs(out - reference) <= 2 * np.spacing(reference))
+
+    def test_vexp_is_zero_at_and_below_exp_min(self):
+        import numpy as np
+
+        from torchrl_maxconddiv._cpu_kernel import EXP_MIN, _vexp
+
+        x = np.array([EXP_MIN, EXP_MIN - 1e-9, -1e4, -np.inf])
+        out = np.full(4, 7.0)
+        _vexp(x, out, np.empty(4, dtype=np.int64), 0, 4)
+        assert np.all(out == 0.0)
+
+    def test_bad_backend(self):
+        state = inc.init_state(1, 4, 3)
+        with pytest.raises(ValueError, match="backend"):
+            inc.step(state, torch.ones(1, 3), 2, 1.0, 1.0, backend="numba")
+        with pytest.raises(ValueError, match="float64 state on the CPU"):
+            inc.step(
+                inc.init_state(1, 4, 3, dtype=torch.float32),
+                torch.ones(1, 3),
+                2,
+                1.0,
+                1.0,
+                backend="cpu_kernel",
+            )
