@@ -12,8 +12,11 @@ transitions of the paper's envs under random actions (rounded to two decimals):
 - ``naive``: a faithful re-implementation of the paper's estimator (Appendix E:
   float64, eight Gram matrices by expansion, one env at a time);
 - ``exact``: :func:`torchrl_maxconddiv.ccsd` on all B windows in one call;
-- ``transform``: :class:`MaxCondDivTransform` (incremental path) stepping on
-  TensorDicts, what an env pays per step;
+- ``step_torch`` / ``step_kernel``: :func:`torchrl_maxconddiv.incremental.step`
+  alone (in place), with its torch backend and with its compiled CPU kernel
+  (the default on CPU);
+- ``transform``: :class:`MaxCondDivTransform` (incremental path, the kernel on
+  CPU) stepping on TensorDicts, what an env pays per step;
 - ``compiled``: the same transform with ``compile=True`` (HalfCheetah, 2 tau = 400,
   B = 1 and 16 only: each costs a compilation);
 - ``rnd``: TorchRL's ``RNDTransform`` stepping on the same TensorDicts.
@@ -168,15 +171,43 @@ def bench_step_costs(quick: bool, device: str) -> list[dict]:
 
                 t_exact = timeit(exact, min_time)
 
+                step_costs = {}
+                for backend in ("torch", "cpu_kernel"):
+                    if backend == "cpu_kernel" and device != "cpu":
+                        step_costs[backend] = None
+                        continue
+                    state = inc.init_state(b, width, 2 * ds + da, device=device)
+                    zd = z.double()
+                    for t in range(width):
+                        state, _ = inc.step(state, zd[t], x_dim, 1.0, 1.0, inplace=True)
+                    steps = iter(list(zd[width:]) * 10_000)
+
+                    def inc_step(
+                        state=state, steps=steps, backend=backend, x_dim=x_dim
+                    ):
+                        inc.step(
+                            state,
+                            next(steps),
+                            x_dim,
+                            1.0,
+                            1.0,
+                            inplace=True,
+                            backend=backend,
+                        )
+
+                    step_costs[backend] = timeit(inc_step, min_time)
+
+                # each step writes its reward into its own next TensorDict (no
+                # clone in the timed call: the env gives a fresh one each step)
                 transform = MaxCondDivTransform(tau=half, sigma=1.0).to(device)
                 tds = [step_tds(z[t], ds, da, device) for t in range(z.shape[0])]
                 for root, nxt in tds[:width]:
-                    transform._step(root, nxt.clone())
+                    transform._step(root, nxt)
                 cursor = iter(tds[width:] * 10_000)
 
                 def transform_step(transform=transform, cursor=cursor):
                     root, nxt = next(cursor)
-                    transform._step(root, nxt.clone())
+                    transform._step(root, nxt)
 
                 t_transform = timeit(transform_step, min_time)
 
@@ -185,12 +216,12 @@ def bench_step_costs(quick: bool, device: str) -> list[dict]:
                     compiled = MaxCondDivTransform(tau=half, sigma=1.0, compile=True)
                     compiled = compiled.to(device)
                     for root, nxt in tds[:width]:
-                        compiled._step(root, nxt.clone())
+                        compiled._step(root, nxt)
                     cursor_c = iter(tds[width:] * 10_000)
 
                     def compiled_step(compiled=compiled, cursor=cursor_c):
                         root, nxt = next(cursor)
-                        compiled._step(root, nxt.clone())
+                        compiled._step(root, nxt)
 
                     t_compiled = timeit(compiled_step, min_time)
 
@@ -201,7 +232,7 @@ def bench_step_costs(quick: bool, device: str) -> list[dict]:
                 root, nxt = tds[-1]
 
                 def rnd_step(rnd=rnd, root=root, nxt=nxt):
-                    rnd._step(root, nxt.clone())
+                    rnd._step(root, nxt)
 
                 t_rnd = timeit(rnd_step, min_time)
 
@@ -217,6 +248,10 @@ def bench_step_costs(quick: bool, device: str) -> list[dict]:
                         "B": b,
                         "naive_ms": 1e3 * t_naive / b,
                         "exact_ms": 1e3 * t_exact / b,
+                        "step_torch_ms": 1e3 * step_costs["torch"] / b,
+                        "step_kernel_ms": None
+                        if step_costs["cpu_kernel"] is None
+                        else 1e3 * step_costs["cpu_kernel"] / b,
                         "transform_ms": 1e3 * t_transform / b,
                         "compiled_ms": None
                         if t_compiled is None
@@ -317,7 +352,7 @@ def md_table(rows: list[dict]) -> str:
         cells = [
             (f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}")
             if isinstance(v, float)
-            else str(v)
+            else ("-" if v is None else str(v))
             for v in row.values()
         ]
         lines.append("| " + " | ".join(cells) + " |")

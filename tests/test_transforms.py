@@ -354,6 +354,27 @@ class TestMaxCondDivTransform:
         assert r_env.abs() > 1e-3
         torch.testing.assert_close(r_env, r_restored)
 
+    def test_load_into_a_stepped_transform(self):
+        # the transform caches views of its buffers (and the CPU kernel bound to
+        # them): loading a state dict replaces the buffers, the cache follows
+        env = make_env(max_steps=50, seed=5)
+        td = env.reset()
+        for _ in range(6):
+            td = env.rand_step(td)["next"].exclude("intrinsic_reward", "reward")
+        saved = {k: v.clone() for k, v in env.transform.state_dict().items()}
+        other = make_env(max_steps=50, seed=6)
+        other.rollout(4)  # its own windows, views cached
+        other.transform.load_state_dict(saved)
+        root = td.set("action", torch.rand(2) * 2 - 1)
+        nxt = TensorDict(
+            observation=torch.randn(3), done=torch.zeros(1, dtype=torch.bool)
+        )
+        r_env = env.transform._step(root.clone(), nxt.clone())["intrinsic_reward"]
+        r_other = other.transform._step(root.clone(), nxt.clone())["intrinsic_reward"]
+        assert r_env.abs() > 1e-3
+        torch.testing.assert_close(r_env, r_other)
+        torch.testing.assert_close(other.transform._window, env.transform._window)
+
     # ------------------------------------------------------ reward modes
     def test_replace_reward(self):
         env = TransformedEnv(

@@ -41,12 +41,20 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from torchrl_maxconddiv.functional import EXP_MIN, logsumexp
 
-__all__ = ["SlidingState", "end_episodes", "init_state", "step", "window_view"]
+__all__ = [
+    "KernelStepper",
+    "SlidingState",
+    "end_episodes",
+    "init_state",
+    "step",
+    "window_view",
+]
 
 _A_F, _A_C, _B_F, _B_C = range(4)
 
@@ -227,13 +235,8 @@ def step(
         raise ValueError(
             f"backend must be 'auto', 'torch' or 'cpu_kernel', got {backend!r}."
         )
-    kernel_ok = _kernel_applies(state)
-    if backend == "cpu_kernel" and not kernel_ok:
-        raise ValueError(
-            "backend='cpu_kernel' needs a float64 state on the CPU "
-            f"(got {state.window.dtype} on {state.window.device})."
-        )
-    if kernel_ok and backend != "torch" and not torch.compiler.is_compiling():
+    kernel = backend == "cpu_kernel" or (backend == "auto" and _kernel_applies(state))
+    if kernel and not torch.compiler.is_compiling():
         return _kernel_step(state, z, x_dim, sigma, sigma_y, step_mask, rtol, inplace)
     window, anchor, sqnorm, start, length, mant, scale, err = state
     eps = torch.finfo(window.dtype).eps
@@ -383,34 +386,76 @@ def _kernel_applies(state: SlidingState) -> bool:
 
 
 def _kernel_step(state, z, x_dim, sigma, sigma_y, step_mask, rtol, inplace):
-    from torchrl_maxconddiv import _cpu_kernel
-
     if not inplace:
         state = SlidingState(*(t.clone() for t in state))
-    n_envs = state.window.shape[0]
-    if step_mask is None:
-        active = torch.ones(n_envs, dtype=torch.bool)
-    else:
-        active = step_mask.to(device="cpu", dtype=torch.bool).reshape(n_envs)
-    z = z.detach().to(device="cpu", dtype=torch.float64).reshape(n_envs, -1)
-    reward = torch.empty(n_envs, dtype=torch.float64)
-    refreshed = torch.empty(n_envs, dtype=torch.int64)
-    args = (
-        *(t.numpy() for t in state),  # views: the kernel writes the state in place
-        z.contiguous().numpy(),
-        active.numpy(),
-        int(x_dim),
-        float(sigma),
-        float(sigma_y),
-        float(rtol),
-        reward.numpy(),
-        refreshed.numpy(),
-    )
-    # as many threads as torch's intra-op setting, one chunk of envs each
-    threads = min(torch.get_num_threads(), n_envs, _cpu_kernel.max_threads())
-    if threads > 1:
-        _cpu_kernel.set_threads(threads)
-        _cpu_kernel.step_kernel_parallel(*args, threads)
-    else:
-        _cpu_kernel.step_kernel(*args)
-    return state, reward
+    return state, KernelStepper(state)(z, x_dim, sigma, sigma_y, step_mask, rtol)
+
+
+class KernelStepper:
+    """:func:`step` with the CPU kernel, bound to one state's tensors, in place.
+
+    Holds numpy views of the state (made once: callers that step the same
+    tensors every env step, like :class:`MaxCondDivTransform`, save their
+    conversion). The kernel uses as many threads as ``torch.get_num_threads()``
+    (one chunk of envs each) when there are several envs.
+
+    Args:
+        state: a float64 CPU state (:func:`init_state`); stepped in place.
+    """
+
+    def __init__(self, state: SlidingState) -> None:
+        if not _kernel_applies(state):
+            raise ValueError(
+                "backend='cpu_kernel' needs a float64 state on the CPU "
+                f"(got {state.window.dtype} on {state.window.device})."
+            )
+        from torchrl_maxconddiv import _cpu_kernel
+
+        self.state = state
+        self._kernel = _cpu_kernel
+        self._arrays = tuple(t.numpy() for t in state)  # views: written in place
+        n_envs = state.window.shape[0]
+        self._everyone = np.ones(n_envs, dtype=bool)
+        self._refreshed = np.empty(n_envs, dtype=np.int64)
+
+    @property
+    def refreshed(self) -> np.ndarray:
+        """Rows recomputed exactly at the last step, per env."""
+        return self._refreshed
+
+    def __call__(
+        self,
+        z: Tensor,
+        x_dim: int,
+        sigma: float,
+        sigma_y: float,
+        step_mask: Tensor | None = None,
+        rtol: float = 1e-9,
+    ) -> Tensor:
+        """Steps the state with ``z`` ``[N, d]``; returns the rewards ``[N]``."""
+        n_envs = self._everyone.shape[0]
+        if step_mask is None:
+            active = self._everyone
+        else:
+            active = step_mask.to(device="cpu", dtype=torch.bool).reshape(n_envs)
+            active = active.numpy()
+        z = z.detach().to(device="cpu", dtype=torch.float64).reshape(n_envs, -1)
+        reward = torch.empty(n_envs, dtype=torch.float64)
+        args = (
+            *self._arrays,
+            z.contiguous().numpy(),
+            active,
+            int(x_dim),
+            float(sigma),
+            float(sigma_y),
+            float(rtol),
+            reward.numpy(),
+            self._refreshed,
+        )
+        threads = min(torch.get_num_threads(), n_envs, self._kernel.max_threads())
+        if threads > 1:
+            self._kernel.set_threads(threads)
+            self._kernel.step_kernel_parallel(*args, threads)
+        else:
+            self._kernel.step_kernel(*args)
+        return reward

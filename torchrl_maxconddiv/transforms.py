@@ -356,6 +356,10 @@ class MaxCondDivTransform(Transform):
                 batch_shape.numel(), width, z.shape[-1], device=z.device
             )
             self._store(fresh, batch_shape)
+        return self._flat(batch_shape)[0]
+
+    def _flat(self, batch_shape: torch.Size):
+        """(state views ``[N, ...]``, kernel stepper or None), cached per buffers."""
         buffers = tuple(self._buffers[name] for name in self._STATE)
         cached = self.__dict__.get("_flat_state")
         if cached is not None and all(
@@ -366,8 +370,11 @@ class MaxCondDivTransform(Transform):
         flat = inc.SlidingState(
             *(b.reshape(n, *b.shape[len(batch_shape) :]) for b in buffers)
         )
-        self.__dict__["_flat_state"] = (buffers, flat)
-        return flat
+        stepper = None
+        if inc._kernel_applies(flat) and not self.compile:
+            stepper = inc.KernelStepper(flat)
+        self.__dict__["_flat_state"] = (buffers, (flat, stepper))
+        return flat, stepper
 
     def _store(
         self,
@@ -402,13 +409,21 @@ class MaxCondDivTransform(Transform):
         x_dim: int,
         done: Tensor,
         step_mask: Tensor | None,
+        stepper: inc.KernelStepper | None = None,
     ) -> tuple[inc.SlidingState, Tensor]:
-        """One step for ``N`` envs: push, divergence, empty on done. Pure."""
+        """One step for ``N`` envs: push, divergence, empty on done, in place.
+
+        ``stepper``, if given, is the CPU kernel bound to ``state``.
+        """
         n = state.length.numel()
         mask = None if step_mask is None else step_mask.reshape(n, -1).any(-1)
         if self.compile:
             state, reward = _compiled_step()(
                 state, z.reshape(n, -1), x_dim, self.sigma, self.sigma_y, step_mask=mask
+            )
+        elif stepper is not None:
+            reward = stepper(
+                z.reshape(n, -1), x_dim, self.sigma, self.sigma_y, step_mask=mask
             )
         else:  # in place: the buffers are this step's own, nobody else reads them
             state, reward = inc.step(
@@ -480,13 +495,15 @@ class MaxCondDivTransform(Transform):
     ) -> TensorDictBase:
         batch_shape = next_tensordict.batch_size
         z, x_dim = self._transitions(tensordict, next_tensordict)
-        held = self._state(z, batch_shape)
+        self._state(z, batch_shape)  # shaped, or created, for this step
+        held, stepper = self._flat(batch_shape)
         state, reward = self._advance(
             held,
             z,
             x_dim,
             self._done(next_tensordict),
             tensordict.get("_step", None),
+            stepper,
         )
         self._store(state, batch_shape, held)
         return self._write(next_tensordict, reward.reshape(batch_shape))
