@@ -358,6 +358,25 @@ class TestEnv:
         env.close()
 
 
+def test_final_evaluation_runs_with_the_runs_threads(tmp_path, monkeypatch):
+    import torchrl_maxconddiv.trainers.common as common
+
+    seen, evaluate = [], common.evaluate_policy
+
+    def spy(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return evaluate(*args, **kwargs)
+
+    monkeypatch.setattr(common, "evaluate_policy", spy)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)  # as TorchRL leaves it after closing the SerialEnv
+    try:
+        train(tiny_random(checkpoint_eval_steps=0, threads=1), tmp_path / "run")
+    finally:
+        torch.set_num_threads(before)
+    assert seen == [1]
+
+
 class TestTabularQ:
     def test_cell_onehot(self):
         from torchrl_maxconddiv.trainers.dqn import CellOneHot

@@ -1010,6 +1010,9 @@ def finish_run(
         plot_states,
     )
 
+    # Closing a batched env (the collector's shutdown) sets torch's thread count
+    # to min(initial, current + workers) in TorchRL 0.15: set the run's again.
+    torch.set_num_threads(config.threads)
     start = time.perf_counter()
     metrics, episodes = evaluate_policy(config, policy, config.eval_steps)
     eval_seconds = time.perf_counter() - start
