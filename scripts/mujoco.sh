@@ -7,14 +7,16 @@
 # policies but the final one removed) and results/mujoco/summary.{json,md}.
 # Finished runs are skipped, so a second call completes an interrupted sweep.
 #   bash scripts/mujoco.sh            # or: FRAMES=16000 bash scripts/mujoco.sh
-# STREAM=ppo or STREAM=random runs only that method (two sweeps side by side).
+# STREAM=ppo or STREAM=random runs only that method, SEEDS="1 2" only those
+# seeds (sweeps side by side; never two on the same runs).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=results/mujoco
 frames=${FRAMES:-32000}
 stream=${STREAM:-all}
+seeds=${SEEDS:-0 1 2}
 mkdir -p "$out"
-for seed in 0 1 2; do
+for seed in $seeds; do
   for env in hopper halfcheetah ant; do
     for method in maxconddiv random; do
       [[ "$stream" == all || "$stream" == ppo && "$method" == maxconddiv \
