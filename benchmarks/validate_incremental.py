@@ -4,7 +4,8 @@
 
 For each setting, a random walk of N envs (episode ends with probability
 ``p_done`` per step, 50-sigma jumps with probability 0.01) is fed to the
-incremental estimator step by step, and every reward is compared with the
+incremental estimator step by step (with each backend: the CPU kernel, the
+default on CPU, and the torch ops), and every reward is compared with the
 batched exact estimator (itself tested against the per-step exact path).
 Writes ``incremental_accuracy.json`` and ``.md``.
 """
@@ -12,6 +13,7 @@ Writes ``incremental_accuracy.json`` and ``.md``.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import time
 from pathlib import Path
@@ -50,7 +52,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(1)  # small sequential kernels: threads only add hand-offs
     rows = []
-    for n_envs, steps, width, ds, da, sigma, p_done in SETTINGS:
+    for (n_envs, steps, width, ds, da, sigma, p_done), backend in itertools.product(
+        SETTINGS, ("cpu_kernel", "torch")
+    ):
         z, done = rollout(n_envs, steps, ds, da, sigma, p_done)
         x_dim = ds + da
         start = time.perf_counter()
@@ -58,7 +62,7 @@ def main(argv=None) -> int:
         got = torch.empty(n_envs, steps, dtype=torch.float64)
         for t in range(steps):
             state, got[:, t] = inc.step(
-                state, z[:, t], x_dim, sigma, sigma, inplace=True
+                state, z[:, t], x_dim, sigma, sigma, inplace=True, backend=backend
             )
             state = inc.end_episodes(state, done[:, t])
         seconds = time.perf_counter() - start
@@ -70,6 +74,7 @@ def main(argv=None) -> int:
         worst = int(rel.argmax())
         rows.append(
             {
+                "backend": backend,
                 "envs": n_envs,
                 "steps": steps,
                 "2tau": width,
