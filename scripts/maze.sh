@@ -10,6 +10,8 @@
 # Writes results/maze/<group>-seed<S>/ (checkpoints removed but the final
 # policy), results/maze/summary.{json,md} and the side-by-side figures.
 # Finished runs are skipped, so a second call completes an interrupted sweep.
+# SEEDS="1" and GROUPS="maxconddiv random" restrict it (sweeps side by side;
+# never two on the same runs); the summary and figures cover every finished run.
 #   bash scripts/maze.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -20,8 +22,8 @@ declare -A opts=(
   [maxconddiv-tabular]="--method maxconddiv --set q_input=cell_onehot"
   [random]="--method random"
 )
-for seed in 0 1 2; do
-  for group in maxconddiv maxconddiv-tabular random; do
+for seed in ${SEEDS:-0 1 2}; do
+  for group in ${GROUPS:-maxconddiv maxconddiv-tabular random}; do
     run="$out/$group-seed$seed"
     [[ -f "$run/metrics.json" ]] && continue
     rm -rf "$run"
