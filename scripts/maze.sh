@@ -10,7 +10,7 @@
 # Writes results/maze/<group>-seed<S>/ (checkpoints removed but the final
 # policy), results/maze/summary.{json,md} and the side-by-side figures.
 # Finished runs are skipped, so a second call completes an interrupted sweep.
-# SEEDS="1" and GROUPS="maxconddiv random" restrict it (sweeps side by side;
+# SEEDS="1" and RUNS="maxconddiv random" restrict it (sweeps side by side;
 # never two on the same runs); the summary and figures cover every finished run.
 #   bash scripts/maze.sh
 set -euo pipefail
@@ -23,7 +23,7 @@ declare -A opts=(
   [random]="--method random"
 )
 for seed in ${SEEDS:-0 1 2}; do
-  for group in ${GROUPS:-maxconddiv maxconddiv-tabular random}; do
+  for group in ${RUNS:-maxconddiv maxconddiv-tabular random}; do
     run="$out/$group-seed$seed"
     [[ -f "$run/metrics.json" ]] && continue
     rm -rf "$run"
