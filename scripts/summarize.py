@@ -6,6 +6,8 @@ Reads ``RESULTS_DIR/<name>-seed<S>/metrics.json`` (``<name>`` is ``<method>``
 or ``<env>-<method>``) and writes ``RESULTS_DIR/summary.json`` and
 ``summary.md``: the command, the machine, every run's metrics and, per group,
 the mean, the sample standard deviation (ddof=1) and the min and max over seeds.
+Maze runs also get ``start_share``: the fraction of the final evaluation's
+states (``evaluation_states.npz``) in the start cell (0, 0).
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ import statistics
 import subprocess
 import sys
 from pathlib import Path
+
+import numpy as np
 
 DEFAULT_KEYS = (
     "visited_cells",
@@ -85,6 +89,11 @@ def main(argv=None) -> None:
         row = {"group": group, "env": m["env"], "method": m["method"]}
         row |= {"seed": int(seed), "frames": m["frames"]}
         row |= {k: m.get(k) for k in keys}
+        states_file = run / "evaluation_states.npz"
+        if m["env"] in ("maze", "open_grid") and states_file.is_file():
+            # the share of evaluation states in the start cell (0, 0)
+            states = np.load(states_file)["states"]
+            row["start_share"] = float((np.abs(states[:, :2]).sum(1) < 0.5).mean())
         rows.append(row)
     if not rows:
         sys.exit(f"no finished runs under {out}")
@@ -94,10 +103,10 @@ def main(argv=None) -> None:
     stats = {}
     for group, members in groups.items():
         stats[group] = {"seeds": [r["seed"] for r in members]}
-        for key in members[0]:
+        for key in dict.fromkeys(k for r in members for k in r):
             if key in ("group", "env", "method", "seed", "frames"):
                 continue
-            values = [float(r[key]) for r in members if r[key] is not None]
+            values = [float(r[key]) for r in members if r.get(key) is not None]
             if not values:
                 continue
             std = statistics.stdev(values) if len(values) > 1 else float("nan")
@@ -117,6 +126,7 @@ def main(argv=None) -> None:
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     keys = [k for k in rows[0] if k not in ("env",)]
+    keys += [k for r in rows for k in r if k not in keys and k != "env"]
     lines = [
         f"Command: `{args.command}`",
         "",
