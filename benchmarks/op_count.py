@@ -1,10 +1,11 @@
-"""How many tensor operations one incremental step issues (why it is overhead-bound).
+"""How many tensor operations the torch backend of the incremental step issues.
 
     python -m benchmarks.op_count [--out results/benchmarks]
 
-Counts the ATen calls of ``incremental.step`` under ``torch.profiler`` (views and
-allocations listed apart) for full windows of HalfCheetah's size, and writes
-``op_count.json``.
+Counts the ATen calls of ``incremental.step(backend="torch")`` under
+``torch.profiler`` (views and allocations listed apart) for full windows of
+HalfCheetah's size, and writes ``op_count.json`` (why that backend is
+overhead-bound on a CPU).
 """
 
 from __future__ import annotations
@@ -37,16 +38,17 @@ def main(argv=None) -> int:
     z = env_transitions("HalfCheetah", 1, width + steps).double()
     state = inc.init_state(1, width, z.shape[-1])
     for t in range(width):
-        state, _ = inc.step(state, z[t], ds + da, 1.0, 1.0)
+        state, _ = inc.step(state, z[t], ds + da, 1.0, 1.0, backend="torch")
     with profile() as prof:
         for t in range(width, width + steps):
-            state, _ = inc.step(state, z[t], ds + da, 1.0, 1.0)
+            state, _ = inc.step(state, z[t], ds + da, 1.0, 1.0, backend="torch")
     events = prof.key_averages()
     total = sum(e.count for e in events) / steps
     kernels = sum(e.count for e in events if e.key not in VIEWS) / steps
     result = {
         "machine": machine(),
         "setting": "HalfCheetah transitions, 2tau=400, d=23+17, B=1, full windows",
+        "backend": "torch (the CPU kernel is one call per step)",
         "aten_calls_per_step": total,
         "non_view_calls_per_step": kernels,
     }

@@ -73,14 +73,23 @@ def machine() -> dict:
     }
 
 
-def timeit(fn, min_time: float, min_reps: int = 3) -> float:
-    """Seconds per call (best of the batches of calls that fill ``min_time``)."""
+def timeit(fn, min_time: float, min_reps: int = 3, blocks: int = 5) -> float:
+    """Seconds per call: the best of ``blocks`` blocks of calls, each filling
+    ``min_time / blocks`` (at least ``min_reps`` calls over all blocks).
+
+    The best block, not the mean: this shared 2-core machine has bursts of
+    other load that a mean would charge to whichever figure was running.
+    """
     fn()
-    reps, start = 0, time.perf_counter()
-    while reps < min_reps or time.perf_counter() - start < min_time:
-        fn()
-        reps += 1
-    return (time.perf_counter() - start) / reps
+    best = float("inf")
+    per_block = max(1, -(-min_reps // blocks))
+    for _ in range(blocks):
+        reps, start = 0, time.perf_counter()
+        while reps < per_block or time.perf_counter() - start < min_time / blocks:
+            fn()
+            reps += 1
+        best = min(best, (time.perf_counter() - start) / reps)
+    return best
 
 
 GYM_IDS = {
@@ -307,8 +316,10 @@ def bench_collector(quick: bool) -> list[dict]:
                 ),
             )
         env.set_seed(0)
+        # the post-processor runs at tens of frames/s here: fewer batches of it
+        frames = fpb * 3 if postproc is not None else total
         return Collector(
-            env, None, frames_per_batch=fpb, total_frames=total, postproc=postproc
+            env, None, frames_per_batch=fpb, total_frames=frames, postproc=postproc
         )
 
     kinds = [
@@ -383,6 +394,10 @@ def main(argv: list[str] | None = None) -> int:
         "Machine: " + ", ".join(f"{k}={v}" for k, v in info.items()),
         "",
         f"## Per env-step cost ({args.device}, ms per env and step; full windows)",
+        "",
+        "Threads: torch's intra-op setting above; the CPU kernel (`step_kernel`, "
+        "and the transform on CPU) splits B >= 2 envs into as many parallel "
+        "chunks. `naive` is NumPy (its BLAS may thread too).",
         "",
         md_table(steps),
     ]

@@ -74,13 +74,17 @@ def make_env(seed, max_steps):
     return DriftEnv(max_steps=max_steps, seed=seed)
 
 
+PATHS = ["batched", "incremental"]
+
+
 class TestMaxCondDivPostProc:
-    def test_collector_postproc_equals_env_side_transform(self):
+    @pytest.mark.parametrize("path", PATHS)
+    def test_collector_postproc_equals_env_side_transform(self, path):
         """Same data: rewards written at each step vs computed per batch."""
         fns = [functools.partial(make_env, i, k) for i, k in enumerate((5, 9, 14))]
         env = TransformedEnv(SerialEnv(3, fns), MaxCondDivTransform(3, 1.5))
         env.set_seed(0)
-        postproc = MaxCondDivPostProc(3, 1.5, out_key="postproc_reward")
+        postproc = MaxCondDivPostProc(3, 1.5, out_key="postproc_reward", path=path)
         collector = Collector(env, None, frames_per_batch=60, total_frames=180)
         for batch in collector:
             batch = postproc(batch.clone())
@@ -91,7 +95,8 @@ class TestMaxCondDivPostProc:
                 atol=1e-6,
             )
         collector.shutdown()
-        assert postproc._carry_len.shape == (3,)
+        carried = postproc._carry_len if path == "batched" else postproc._window_len
+        assert carried.shape == (3,) and carried.any()
 
     def test_in_a_collector(self):
         postproc = MaxCondDivPostProc(3, 1.5)
@@ -106,7 +111,8 @@ class TestMaxCondDivPostProc:
         collector.shutdown()
         assert all(("next", "intrinsic_reward") in b.keys(True) for b in batches)
 
-    def test_state_dict_carries_and_mismatch_errors(self):
+    @pytest.mark.parametrize("path", PATHS)
+    def test_state_dict_carries_and_mismatch_errors(self, path):
         z, done = random_rollout(2, 30, 3, 2, seed=2, p_done=0.0)
 
         def as_td(z, done):
@@ -122,14 +128,22 @@ class TestMaxCondDivPostProc:
                 batch_size=z.shape[:2],
             )
 
-        a = MaxCondDivPostProc(3, 1.0)
+        a = MaxCondDivPostProc(3, 1.0, path=path)
         a(as_td(z[:, :20], done[:, :20]))
-        b = MaxCondDivPostProc(3, 1.0)
+        b = MaxCondDivPostProc(3, 1.0, path=path)
         b.load_state_dict(a.state_dict())
         ra = a(as_td(z[:, 20:], done[:, 20:]))["next", "intrinsic_reward"]
         rb = b(as_td(z[:, 20:], done[:, 20:]))["next", "intrinsic_reward"]
         torch.testing.assert_close(ra, rb)
-        assert a._carry_len.tolist() == [5, 5]  # 2 tau - 1 kept per env
+        if path == "batched":
+            assert a._carry_len.tolist() == [5, 5]  # 2 tau - 1 kept per env
+        else:
+            assert a._window_len.tolist() == [6, 6]  # the full windows
+        # both paths give the env-side rewards: the same numbers
+        other = MaxCondDivPostProc(3, 1.0, path=PATHS[path == "batched"])
+        other(as_td(z[:, :20], done[:, :20]))
+        r_other = other(as_td(z[:, 20:], done[:, 20:]))["next", "intrinsic_reward"]
+        torch.testing.assert_close(ra, r_other, rtol=1e-5, atol=1e-6)
         with pytest.raises(RuntimeError, match="reset_carry"):
             a(as_td(z[:1, :5], done[:1, :5]))
         a.reset_carry()
@@ -138,3 +152,7 @@ class TestMaxCondDivPostProc:
     def test_joint_is_refused(self):
         with pytest.raises(ValueError, match="conditional"):
             MaxCondDivPostProc(3, divergence="joint")
+
+    def test_bad_path(self):
+        with pytest.raises(ValueError, match="path"):
+            MaxCondDivPostProc(3, path="fast")

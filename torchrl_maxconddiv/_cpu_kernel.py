@@ -533,7 +533,11 @@ def max_threads() -> int:
     return numba.config.NUMBA_NUM_THREADS
 
 
+_threads = [0]  # the last count set here (numba.get_num_threads costs ~0.1 ms)
+
+
 def set_threads(n: int) -> None:
     """Threads of :func:`step_kernel_parallel` from now on (a numba setting)."""
-    if numba.get_num_threads() != n:
+    if _threads[0] != n:
         numba.set_num_threads(n)
+        _threads[0] = n

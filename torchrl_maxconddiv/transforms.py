@@ -93,13 +93,13 @@ class MaxCondDivTransform(Transform):
             (the MaxJDiv ablation, :func:`~torchrl_maxconddiv.joint_csd`).
         method: ``"incremental"`` (default for the conditional divergence):
             O(tau d) per env and step by updating row sums
-            (:mod:`torchrl_maxconddiv.incremental`), equal to the exact estimator
-            to ~1e-9 relative; ``"exact"``: recompute the estimator on every
-            window, O(tau^2 d) (the only choice for ``divergence="joint"``).
-        compile: run the incremental step through :func:`torch.compile`
-            (fuses some of its small kernels: 1.3-1.8x faster per step in
-            ``results/benchmarks``, after a compilation of tens of seconds per
-            process and shape). Default ``False``.
+            (:mod:`torchrl_maxconddiv.incremental`; on CPU one compiled kernel,
+            elsewhere torch ops), equal to the exact estimator to ~1e-9
+            relative; ``"exact"``: recompute the estimator on every window,
+            O(tau^2 d) (the only choice for ``divergence="joint"``).
+        compile: run the torch-ops incremental step through
+            :func:`torch.compile` (for GPUs; on CPU the default kernel is
+            faster, see ``results/benchmarks``). Default ``False``.
 
     A non-finite value in an observation or an action raises a
     :class:`ValueError` naming the key, before any state is changed.
@@ -182,7 +182,6 @@ class MaxCondDivTransform(Transform):
         self.sigma_y = self.sigma if sigma_y is None else float(sigma_y)
         self.divergence = divergence
         self._reset_key = None if reset_key is None else unravel_key(reset_key)
-        # Lazily shaped at the first step: [*batch, 2 tau, d_z] and [*batch].
         if method is None:
             method = "incremental" if divergence == "conditional" else "exact"
         if method not in ("incremental", "exact"):
@@ -197,8 +196,8 @@ class MaxCondDivTransform(Transform):
         self.method = method
         self.compile = bool(compile)
         # Lazily shaped at the first step (see _state): the ring-buffer window
-        # [*batch, 2 tau, d], its length and start [*batch], and the row sums
-        # [*batch, 4, 2 tau] of the incremental estimator.
+        # [*batch, d, 2 tau] (coordinate-major), its length and start [*batch],
+        # and the row sums [*batch, 4, 2 tau] of the incremental estimator.
         for name in self._STATE:
             dtype = torch.long if name in ("_window_len", "_window_start") else None
             self.register_buffer(name, torch.zeros(0, dtype=dtype))
@@ -591,16 +590,21 @@ class MaxCondDivPostProc(MaxCondDivTransform):
     Give it to a collector as ``postproc``, with an env that does *not* carry a
     :class:`MaxCondDivTransform`: each batch ``[B, T]`` (``B`` envs, ``T`` steps)
     gets, at every step, exactly the reward the env-side transform would have
-    written, computed for all steps at once (:mod:`torchrl_maxconddiv.batched`),
-    the form that pays off on a GPU. Each env's last ``2 tau - 1`` transitions are
-    carried from one batch to the next, so consecutive batches of the same envs
-    must come in order (``Collector``, or ``MultiSyncCollector`` with
+    written, computed per batch (see ``path``). Each env's window is carried
+    from one batch to the next, so consecutive batches of the same envs must
+    come in order (``Collector``, or ``MultiSyncCollector`` with
     ``cat_results="stack"``). The carry is module state: it is saved by
     :meth:`state_dict`; :meth:`reset_carry` forgets it.
 
     Arguments are those of :class:`MaxCondDivTransform` (conditional divergence
-    only). The policy does not see the intrinsic reward during collection, which
-    on-policy algorithms (PPO) do not need.
+    only), and ``path``: ``"batched"`` (all steps at once, carrying the last
+    ``2 tau - 1`` transitions), ``"incremental"`` (the env-side transform's
+    update stepped over the batch's time dimension, carrying the window state;
+    on CPU this is the compiled kernel, hundreds of times faster than
+    ``"batched"`` there) or ``"auto"`` (default: incremental on CPU, batched
+    elsewhere). Both give the same rewards; each keeps its own carry. The policy
+    does not see the intrinsic reward during collection, which on-policy
+    algorithms (PPO) do not need.
 
     Examples:
         >>> from torchrl.collectors import Collector
@@ -615,10 +619,22 @@ class MaxCondDivPostProc(MaxCondDivTransform):
         >>> collector.shutdown()
     """
 
-    def __init__(self, tau: int, sigma: float = 1.0, **kwargs) -> None:
+    def __init__(
+        self,
+        tau: int,
+        sigma: float = 1.0,
+        *,
+        path: Literal["auto", "batched", "incremental"] = "auto",
+        **kwargs,
+    ) -> None:
         if kwargs.get("divergence", "conditional") != "conditional":
             raise ValueError("MaxCondDivPostProc supports divergence='conditional'.")
+        if path not in ("auto", "batched", "incremental"):
+            raise ValueError(
+                f"path must be 'auto', 'batched' or 'incremental', got {path!r}."
+            )
         super().__init__(tau, sigma, **kwargs)
+        self.path = path
         self.register_buffer("_carry_history", torch.zeros(0))
         self.register_buffer("_carry_len", torch.zeros(0, dtype=torch.long))
 
@@ -626,6 +642,7 @@ class MaxCondDivPostProc(MaxCondDivTransform):
         """Forgets the carried windows: the next batch starts every env afresh."""
         self._carry_history = self._carry_history.new_zeros(0)
         self._carry_len = self._carry_len.new_zeros(0)
+        self.reset_window()
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         for name in ("_carry_history", "_carry_len"):
@@ -637,20 +654,50 @@ class MaxCondDivPostProc(MaxCondDivTransform):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         z, x_dim, done, next_td = self._trajectory_inputs(tensordict)
+        path = self.path
+        if path == "auto":
+            path = "incremental" if z.device.type == "cpu" else "batched"
+        if path == "incremental":
+            reward = self._stepped_rewards(z, done, x_dim)
+        else:
+            reward = self._batched_rewards(z, done, x_dim)
+        self._write(next_td, reward.reshape(tensordict.batch_size))
+        return tensordict
+
+    def _mismatch(self, held: int, n_rows: int) -> RuntimeError:
+        return RuntimeError(
+            f"MaxCondDivPostProc carries windows for {held} envs but got a batch "
+            f"of {n_rows}: feed batches of the same envs, or call reset_carry() "
+            "first."
+        )
+
+    def _stepped_rewards(self, z: Tensor, done: Tensor, x_dim: int) -> Tensor:
+        """The env-side update over the time dimension, on the window buffers."""
+        n_rows = z.shape[0]
+        if self._window_len.shape != (n_rows,) and self._window_len.any():
+            raise self._mismatch(self._window_len.numel(), n_rows)
+        batch_shape = torch.Size([n_rows])
+        self._state(z[:, 0], batch_shape)  # shaped, or created
+        held, stepper = self._flat(batch_shape)
+        state, rewards = held, []
+        for t in range(z.shape[1]):
+            state, reward = self._advance(
+                state, z[:, t], x_dim, done[:, t], None, stepper
+            )
+            rewards.append(reward)
+        self._store(state, batch_shape, held)
+        return torch.stack(rewards, -1)
+
+    def _batched_rewards(self, z: Tensor, done: Tensor, x_dim: int) -> Tensor:
         n_rows, dim = z.shape[0], z.shape[-1]
         carry = None
         if self._carry_history.shape == (n_rows, 2 * self.tau - 1, dim):
             carry = Carry(self._carry_history, self._carry_len)
         elif self._carry_len.any():
-            raise RuntimeError(
-                f"MaxCondDivPostProc carries windows for {self._carry_len.numel()} "
-                f"envs but got a batch of {n_rows}: feed batches of the same envs, "
-                "or call reset_carry() first."
-            )
+            raise self._mismatch(self._carry_len.numel(), n_rows)
         reward, carry = self._trajectory_rewards(z, done, x_dim, carry)
         self._carry_history, self._carry_len = carry
-        self._write(next_td, reward.reshape(tensordict.batch_size))
-        return tensordict
+        return reward
 
 
 def _round(value: Tensor, decimals: int) -> Tensor:
