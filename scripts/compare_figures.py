@@ -6,7 +6,8 @@ For each ``RESULTS_DIR/<group>-seed<S>/`` with ``evaluation_states.npz``, draws
 the kernel density of the final evaluation's states (the paper's Figs. 3-4,
 :func:`torchrl_maxconddiv.trainers.plots.plot_kde`'s density and extent) of
 seed ``S``, one panel per group, into ``RESULTS_DIR/kde_seed<S>.png``, and the
-learning curves of those runs into ``RESULTS_DIR/learning_curves_seed<S>.png``.
+learning curves of those runs into ``RESULTS_DIR/learning_curves_seed<S>.png``
+(``..._seed<S>_<ENV>.png`` where the run folders are named ``<ENV>-...``).
 """
 
 from __future__ import annotations
@@ -69,10 +70,11 @@ def main(argv=None) -> None:
         fig.colorbar(image, ax=ax, label="density")
         ax.set_title(f"{run.name}: {len(points[run])} states", fontsize=9)
     fig.tight_layout()
-    path = args.out / f"kde_seed{args.seed}.png"
+    tag = f"seed{args.seed}_{args.env}" if prefix else f"seed{args.seed}"
+    path = args.out / f"kde_{tag}.png"
     fig.savefig(path, dpi=90)
     plt.close(fig)
-    curves = args.out / f"learning_curves_seed{args.seed}.png"
+    curves = args.out / f"learning_curves_{tag}.png"
     plot_learning_curves([RunFolder(r) for r in runs], curves)
     print(f"wrote {path} and {curves}")
 

@@ -37,4 +37,7 @@ done
 if [[ "$stream" == all ]]; then
   python scripts/summarize.py "$out" "bash scripts/mujoco.sh (FRAMES=$frames)" \
     --note "PPO (Table 3) vs uniform random actions, $frames frames per run (the paper: 1,000,000), 10,000-step evaluation."
+  for env in hopper halfcheetah ant; do
+    python scripts/compare_figures.py "$out" "$env" --seed 0
+  done
 fi
