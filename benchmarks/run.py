@@ -316,10 +316,8 @@ def bench_collector(quick: bool) -> list[dict]:
                 ),
             )
         env.set_seed(0)
-        # the post-processor runs at tens of frames/s here: fewer batches of it
-        frames = fpb * 3 if postproc is not None else total
         return Collector(
-            env, None, frames_per_batch=fpb, total_frames=frames, postproc=postproc
+            env, None, frames_per_batch=fpb, total_frames=total, postproc=postproc
         )
 
     kinds = [
@@ -329,7 +327,7 @@ def bench_collector(quick: bool) -> list[dict]:
         "rnd (env transform)",
     ]
     best = dict.fromkeys(kinds, 0.0)
-    for _ in range(1 if quick else 2):  # alternate, keep the best of each
+    for _ in range(1 if quick else 3):  # alternate, keep the best of each
         for kind in kinds:
             collector = make(kind)
             it = iter(collector)

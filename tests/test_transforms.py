@@ -354,6 +354,32 @@ class TestMaxCondDivTransform:
         assert r_env.abs() > 1e-3
         torch.testing.assert_close(r_env, r_restored)
 
+    @pytest.mark.parametrize("how", ["deepcopy", "pickle", "clone"])
+    def test_copies_step_their_own_buffers(self, how):
+        import copy
+        import pickle
+
+        env = make_env(max_steps=50, seed=7)
+        env.rollout(5)  # windows held, views and kernel cached
+        transform = env.transform
+        twin = {
+            "deepcopy": lambda t: copy.deepcopy(t),
+            "pickle": lambda t: pickle.loads(pickle.dumps(t)),
+            "clone": lambda t: t.clone(),
+        }[how](transform)
+        assert twin._window_len.tolist() == 5
+        root = TensorDict(observation=torch.randn(3), action=torch.rand(2))
+        nxt = TensorDict(
+            observation=torch.randn(3), done=torch.zeros(1, dtype=torch.bool)
+        )
+        r_twin = twin._step(root.clone(), nxt.clone())["intrinsic_reward"]
+        r_orig = transform._step(root.clone(), nxt.clone())["intrinsic_reward"]
+        torch.testing.assert_close(r_twin, r_orig)
+        # the step landed in each one's own buffers (what state_dict saves)
+        assert twin._window_len.tolist() == 6
+        assert transform._window_len.tolist() == 6
+        torch.testing.assert_close(twin.state_dict()["_window"], transform._window)
+
     def test_load_into_a_stepped_transform(self):
         # the transform caches views of its buffers (and the CPU kernel bound to
         # them): loading a state dict replaces the buffers, the cache follows

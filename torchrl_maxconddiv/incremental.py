@@ -230,6 +230,18 @@ def step(
 
     Returns:
         ``(new_state, reward)``, reward ``[N]`` in the state's dtype.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_maxconddiv import ccsd
+        >>> from torchrl_maxconddiv import incremental as inc
+        >>> z = torch.randn(6, 5, dtype=torch.float64)  # 6 steps, d = 3 + 2
+        >>> state = inc.init_state(1, 6, 5)
+        >>> for t in range(6):
+        ...     state, reward = inc.step(state, z[t : t + 1], 3, 1.0, 1.0)
+        >>> exact = ccsd(z[:3, :3], z[:3, 3:], z[3:, :3], z[3:, 3:])
+        >>> torch.allclose(reward[0], exact)
+        True
     """
     if backend not in ("auto", "torch", "cpu_kernel"):
         raise ValueError(
@@ -401,6 +413,16 @@ class KernelStepper:
 
     Args:
         state: a float64 CPU state (:func:`init_state`); stepped in place.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_maxconddiv import incremental as inc
+        >>> state = inc.init_state(2, 8, 5)  # 2 envs, 2 tau = 8, d = 3 + 2
+        >>> stepper = inc.KernelStepper(state)
+        >>> for _ in range(8):
+        ...     reward = stepper(torch.randn(2, 5), 3, 1.0, 1.0)
+        >>> state.length.tolist(), reward.shape
+        ([8, 8], torch.Size([2]))
     """
 
     def __init__(self, state: SlidingState) -> None:
@@ -409,14 +431,18 @@ class KernelStepper:
                 "backend='cpu_kernel' needs a float64 state on the CPU "
                 f"(got {state.window.dtype} on {state.window.device})."
             )
-        from torchrl_maxconddiv import _cpu_kernel
-
         self.state = state
-        self._kernel = _cpu_kernel
         self._arrays = tuple(t.numpy() for t in state)  # views: written in place
         n_envs = state.window.shape[0]
         self._everyone = np.ones(n_envs, dtype=bool)
         self._refreshed = np.empty(n_envs, dtype=np.int64)
+
+    def bound_to(self, state: SlidingState) -> bool:
+        """Whether this stepper's arrays are the memory of ``state``'s tensors."""
+        return all(
+            a.ctypes.data == t.data_ptr()
+            for a, t in zip(self._arrays, state, strict=True)
+        )
 
     @property
     def refreshed(self) -> np.ndarray:
@@ -452,10 +478,12 @@ class KernelStepper:
             reward.numpy(),
             self._refreshed,
         )
-        threads = min(torch.get_num_threads(), n_envs, self._kernel.max_threads())
+        from torchrl_maxconddiv import _cpu_kernel as kernel
+
+        threads = min(torch.get_num_threads(), n_envs, kernel.max_threads())
         if threads > 1:
-            self._kernel.set_threads(threads)
-            self._kernel.step_kernel_parallel(*args, threads)
+            kernel.set_threads(threads)
+            kernel.step_kernel_parallel(*args, threads)
         else:
-            self._kernel.step_kernel(*args)
+            kernel.step_kernel(*args)
         return reward

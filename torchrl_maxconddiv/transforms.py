@@ -358,13 +358,25 @@ class MaxCondDivTransform(Transform):
         return self._flat(batch_shape)[0]
 
     def _flat(self, batch_shape: torch.Size):
-        """(state views ``[N, ...]``, kernel stepper or None), cached per buffers."""
-        buffers = tuple(self._buffers[name] for name in self._STATE)
+        """(state views ``[N, ...]``, kernel stepper or None), cached per buffers.
+
+        The steps update the buffers in place. The first step of an instance on
+        its buffers (after a ``clone()``, which shares them, a load or a
+        reshape) first gives it its own copies, so no other transform sees them
+        change.
+        """
         cached = self.__dict__.get("_flat_state")
-        if cached is not None and all(
-            a is b for a, b in zip(cached[0], buffers, strict=True)
-        ):
-            return cached[1]  # views of these very buffers (the common case)
+        buffers = tuple(self._buffers[name] for name in self._STATE)
+        if (
+            cached is not None
+            and cached[0] == id(self)
+            and all(a is b for a, b in zip(cached[1], buffers, strict=True))
+            and (cached[2][1] is None or cached[2][1].bound_to(cached[2][0]))
+        ):  # views of these very buffers (a copy or an unpickled one is rebuilt)
+            return cached[2]
+        for name, value in zip(self._STATE, buffers, strict=True):
+            setattr(self, name, value.clone())
+        buffers = tuple(self._buffers[name] for name in self._STATE)
         n = batch_shape.numel()
         flat = inc.SlidingState(
             *(b.reshape(n, *b.shape[len(batch_shape) :]) for b in buffers)
@@ -372,7 +384,7 @@ class MaxCondDivTransform(Transform):
         stepper = None
         if inc._kernel_applies(flat) and not self.compile:
             stepper = inc.KernelStepper(flat)
-        self.__dict__["_flat_state"] = (buffers, (flat, stepper))
+        self.__dict__["_flat_state"] = (id(self), buffers, (flat, stepper))
         return flat, stepper
 
     def _store(
@@ -385,6 +397,12 @@ class MaxCondDivTransform(Transform):
         for i, (name, value) in enumerate(zip(self._STATE, state, strict=True)):
             if held is None or value is not held[i]:  # else updated in place
                 setattr(self, name, value.reshape((*batch_shape, *value.shape[1:])))
+
+    def __getstate__(self):
+        # the cached views and kernel are rebuilt from the buffers of a copy
+        state = super().__getstate__()
+        state.pop("_flat_state", None)
+        return state
 
     def reset_window(self) -> None:
         """Forgets every window, and its shape (e.g. before reuse on another env)."""
