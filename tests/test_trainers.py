@@ -247,8 +247,8 @@ class TestCheckpoints:
         (window,) = windows.values()
         (length,) = lengths.values()
         sigma, tau = config.ccsd()
-        # [num_envs, 2 tau, d] with d = s (2) + a (3, one-hot) + s' (2)
-        assert window.shape == (2, 2 * tau, 7)
+        # [num_envs, d, 2 tau] with d = s (2) + a (3, one-hot) + s' (2)
+        assert window.shape == (2, 7, 2 * tau)
         assert length.tolist() == [150, 150]  # 150 steps each, no episode end yet
         # the rest of the state: networks, buffer, RNGs, the carried tensordict
         for key in ("policy", "loss", "optimizer", "buffer", "rng", "logger", "stats"):
