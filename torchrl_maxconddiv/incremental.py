@@ -437,13 +437,6 @@ class KernelStepper:
         self._everyone = np.ones(n_envs, dtype=bool)
         self._refreshed = np.empty(n_envs, dtype=np.int64)
 
-    def bound_to(self, state: SlidingState) -> bool:
-        """Whether this stepper's arrays are the memory of ``state``'s tensors."""
-        return all(
-            a.ctypes.data == t.data_ptr()
-            for a, t in zip(self._arrays, state, strict=True)
-        )
-
     @property
     def refreshed(self) -> np.ndarray:
         """Rows recomputed exactly at the last step, per env."""

@@ -287,7 +287,8 @@ class MaxCondDivTransform(Transform):
                     "floating observations are required (cast them first, e.g. with "
                     "torchrl.envs.DTypeCastTransform)."
                 )
-            parts.append(value.reshape(*value.shape[:nb], -1))
+            flat = value.dim() == nb + 1
+            parts.append(value if flat else value.reshape(*value.shape[:nb], -1))
         return torch.cat(parts, -1) if len(parts) > 1 else parts[0]
 
     def _action(self, tensordict: TensorDictBase) -> Tensor:
@@ -299,7 +300,9 @@ class MaxCondDivTransform(Transform):
                 f"{list(tensordict.keys(True, True))}). Set action_key."
             )
         nb = tensordict.batch_dims
-        return action.reshape(*action.shape[:nb], -1)
+        return (
+            action if action.dim() == nb + 1 else action.reshape(*action.shape[:nb], -1)
+        )
 
     def _transitions(self, tensordict, next_tensordict) -> Tensor:
         s_t = self._features(tensordict, "root")
@@ -371,8 +374,7 @@ class MaxCondDivTransform(Transform):
             cached is not None
             and cached[0] == id(self)
             and all(a is b for a, b in zip(cached[1], buffers, strict=True))
-            and (cached[2][1] is None or cached[2][1].bound_to(cached[2][0]))
-        ):  # views of these very buffers (a copy or an unpickled one is rebuilt)
+        ):  # views of these very buffers (copies and pickles drop the cache)
             return cached[2]
         for name, value in zip(self._STATE, buffers, strict=True):
             setattr(self, name, value.clone())
