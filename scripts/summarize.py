@@ -126,7 +126,7 @@ def main(argv=None) -> None:
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     keys = [k for k in rows[0] if k not in ("env",)]
-    keys += [k for r in rows for k in r if k not in keys and k != "env"]
+    keys = list(dict.fromkeys([*keys, *(k for r in rows for k in r if k != "env")]))
     lines = [
         f"Command: `{args.command}`",
         "",
