@@ -515,6 +515,26 @@ class TestMaxCondDivTransform:
         assert env.transform._window_len.item() == 3
         torch.testing.assert_close(env.transform._window, window)
 
+    def test_nan_after_a_finite_check_of_the_same_tensor(self):
+        from torchrl_maxconddiv.transforms import _all_finite
+
+        values = torch.randn(5)
+        assert _all_finite(values)
+        values[2] = float("nan")  # same tensor object, now not finite
+        assert not _all_finite(values)
+
+    def test_steps_and_resets_keep_the_buffers(self):
+        # the buffers are updated in place: the same tensors across steps and
+        # episode resets (no copy of the state per step)
+        env = make_env(max_steps=4, seed=8)
+        env.rollout(2)
+        window, length = env.transform._window, env.transform._window_len
+        data = env.rollout(11, break_when_any_done=False)  # resets at 4 and 8
+        assert data["next", "done"].sum() >= 2
+        assert env.transform._window is window
+        assert env.transform._window_len is length
+        assert length.item() == 11 % 4
+
     def test_batch_size_mismatch(self):
         used = make_env(max_steps=50)
         used.rollout(3)

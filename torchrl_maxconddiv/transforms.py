@@ -27,13 +27,13 @@ __all__ = ["MaxCondDivPostProc", "MaxCondDivTransform", "RoundTransform"]
 _DIVERGENCES = {"conditional": ccsd, "joint": joint_csd}
 
 
-@functools.cache
 def _all_finite(t: Tensor) -> bool:
     if t.device.type == "cpu" and not t.requires_grad:
         return bool(np.isfinite(t.numpy()).all())  # ~10x cheaper than torch here
     return bool(torch.isfinite(t).all())
 
 
+@functools.cache
 def _compiled_step():
     """The incremental step through torch.compile, built once per process."""
     return torch.compile(inc.step, dynamic=False)
@@ -340,8 +340,17 @@ class MaxCondDivTransform(Transform):
         for field in inc.SlidingState._fields
     )
 
-    def _state(self, z: Tensor, batch_shape: torch.Size) -> inc.SlidingState:
-        """The window state flattened to ``[N, ...]``, created on first use."""
+    def _state(
+        self, z: Tensor, batch_shape: torch.Size
+    ) -> tuple[inc.SlidingState, inc.KernelStepper | None]:
+        """The window state as ``[N, ...]`` views of the buffers, and the CPU
+        kernel bound to them (``None`` off CPU or with ``compile``).
+
+        Created on first use, cached while the buffers are the same tensors.
+        Steps update the buffers in place; the first step of an instance on its
+        buffers (after a ``clone()``, which shares them, a load or a reshape)
+        gives it its own copies, so that no other transform sees them change.
+        """
         width = 2 * self.tau
         shape = torch.Size((*batch_shape, z.shape[-1], width))
         if self._window.shape != shape:
@@ -357,27 +366,12 @@ class MaxCondDivTransform(Transform):
             fresh = inc.init_state(
                 batch_shape.numel(), width, z.shape[-1], device=z.device
             )
-            self._store(fresh, batch_shape)
-        return self._flat(batch_shape)[0]
-
-    def _flat(self, batch_shape: torch.Size):
-        """(state views ``[N, ...]``, kernel stepper or None), cached per buffers.
-
-        The steps update the buffers in place. The first step of an instance on
-        its buffers (after a ``clone()``, which shares them, a load or a
-        reshape) first gives it its own copies, so no other transform sees them
-        change.
-        """
-        cached = self.__dict__.get("_flat_state")
-        buffers = tuple(self._buffers[name] for name in self._STATE)
-        if (
-            cached is not None
-            and cached[0] == id(self)
-            and all(a is b for a, b in zip(cached[1], buffers, strict=True))
-        ):  # views of these very buffers (copies and pickles drop the cache)
-            return cached[2]
-        for name, value in zip(self._STATE, buffers, strict=True):
-            setattr(self, name, value.clone())
+            for name, value in zip(self._STATE, fresh, strict=True):
+                setattr(self, name, value.reshape((*batch_shape, *value.shape[1:])))
+        elif self._owns_buffers():
+            return self.__dict__["_flat_state"][2]
+        for name in self._STATE:
+            setattr(self, name, self._buffers[name].clone())
         buffers = tuple(self._buffers[name] for name in self._STATE)
         n = batch_shape.numel()
         flat = inc.SlidingState(
@@ -389,16 +383,24 @@ class MaxCondDivTransform(Transform):
         self.__dict__["_flat_state"] = (id(self), buffers, (flat, stepper))
         return flat, stepper
 
-    def _store(
-        self,
-        state: inc.SlidingState,
-        batch_shape: torch.Size,
-        held: inc.SlidingState | None = None,
-    ) -> None:
-        """Writes ``state`` into the buffers, skipping the fields still ``held``."""
-        for i, (name, value) in enumerate(zip(self._STATE, state, strict=True)):
-            if held is None or value is not held[i]:  # else updated in place
-                setattr(self, name, value.reshape((*batch_shape, *value.shape[1:])))
+    def _owns_buffers(self) -> bool:
+        """Whether the cached views are of this instance's current buffers."""
+        cached = self.__dict__.get("_flat_state")
+        return (
+            cached is not None
+            and cached[0] == id(self)  # copies and pickles drop or fail this
+            and all(
+                a is self._buffers[name]
+                for a, name in zip(cached[1], self._STATE, strict=True)
+            )
+        )
+
+    @staticmethod
+    def _store(state: inc.SlidingState, held: inc.SlidingState) -> None:
+        """Writes the fields of ``state`` not updated in place into ``held``."""
+        for new, old in zip(state, held, strict=True):
+            if new is not old:
+                old.copy_(new)
 
     def __getstate__(self):
         # the cached views and kernel are rebuilt from the buffers of a copy
@@ -474,7 +476,7 @@ class MaxCondDivTransform(Transform):
                 "MaxCondDivTransform computed a non-finite intrinsic reward from "
                 "finite inputs; please report this with the window that produced it."
             )
-        return inc.end_episodes(state, ended, inplace=not self.compile), reward
+        return inc.end_episodes(state, ended, inplace=True), reward
 
     def _done(self, next_tensordict: TensorDictBase) -> Tensor:
         done = next_tensordict.get(self.done_key, None)
@@ -514,8 +516,7 @@ class MaxCondDivTransform(Transform):
     ) -> TensorDictBase:
         batch_shape = next_tensordict.batch_size
         z, x_dim = self._transitions(tensordict, next_tensordict)
-        self._state(z, batch_shape)  # shaped, or created, for this step
-        held, stepper = self._flat(batch_shape)
+        held, stepper = self._state(z, batch_shape)
         state, reward = self._advance(
             held,
             z,
@@ -524,7 +525,7 @@ class MaxCondDivTransform(Transform):
             tensordict.get("_step", None),
             stepper,
         )
-        self._store(state, batch_shape, held)
+        self._store(state, held)
         return self._write(next_tensordict, reward.reshape(batch_shape))
 
     def _reset(
@@ -546,9 +547,12 @@ class MaxCondDivTransform(Transform):
                 reset = reset.reshape(self._window_len.shape).to(
                     self._window_len.device
                 )
-            self._window_len = torch.where(
-                reset, torch.zeros_like(self._window_len), self._window_len
-            )
+            if self._owns_buffers():  # in place: the step's cached views stay
+                self._window_len.masked_fill_(reset, 0)
+            else:
+                self._window_len = torch.where(
+                    reset, torch.zeros_like(self._window_len), self._window_len
+                )
         return tensordict_reset
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -697,15 +701,14 @@ class MaxCondDivPostProc(MaxCondDivTransform):
         if self._window_len.shape != (n_rows,) and self._window_len.any():
             raise self._mismatch(self._window_len.numel(), n_rows)
         batch_shape = torch.Size([n_rows])
-        self._state(z[:, 0], batch_shape)  # shaped, or created
-        held, stepper = self._flat(batch_shape)
+        held, stepper = self._state(z[:, 0], batch_shape)
         state, rewards = held, []
         for t in range(z.shape[1]):
             state, reward = self._advance(
                 state, z[:, t], x_dim, done[:, t], None, stepper
             )
             rewards.append(reward)
-        self._store(state, batch_shape, held)
+        self._store(state, held)
         return torch.stack(rewards, -1)
 
     def _batched_rewards(self, z: Tensor, done: Tensor, x_dim: int) -> Tensor:
