@@ -16,8 +16,9 @@ Two differences in *how*, none in *what*:
   subtract the same kernel value, so a step costs six exponentials per row
   instead of eight with rescaling. Exact (re)computations put a sum on scale 0
   when it is at least ``exp(LINEAR_MIN)``, else on its log scale (the far-apart
-  case: cross sums below ``exp(-1250)`` stay exact); a plain sum that cancels
-  below ``exp(LINEAR_MIN)`` is refreshed like any sum whose error bound grew.
+  case: cross sums below ``exp(-1250)`` stay exact); a plain sum that shrinks
+  below ``exp(LINEAR_MIN)`` moves to its log scale (one whose error bound grew
+  is refreshed, as in the torch step).
   Both kinds of sum are valid states for the torch step as well: the two
   implementations can continue each other's windows.
 """
@@ -28,16 +29,19 @@ import math
 
 import numba
 import numpy as np
+import torch
 from numba import njit, prange, uintp
+
+from torchrl_maxconddiv.functional import EXP_MIN
+from torchrl_maxconddiv.incremental import _floor
 
 # A plain (scale 0) sum stays at or above exp(LINEAR_MIN): products of two such
 # sums cannot underflow, and terms below exp(EXP_MIN) are negligible against it.
 LINEAR_MIN = -600.0
 _LINEAR_TINY = math.exp(LINEAR_MIN)
-EXP_MIN = -700.0  # as functional.EXP_MIN
 _EPS = float(np.finfo(np.float64).eps)
 _TINY = float(np.finfo(np.float64).tiny)
-FLOOR = float(np.finfo(np.float64).min) / 64  # as incremental._floor(float64)
+FLOOR = _floor(torch.float64)  # an empty sum's log scale, as the torch step
 
 # Only the distance loops are re-associated (vectorised sums of squares).
 _FAST = {"reassoc", "contract", "nsz"}
@@ -240,7 +244,7 @@ def _term(ms, sc, b, a1, a2, j):
 
 
 @njit(cache=True, error_model="numpy")
-def _step_envs(
+def step_kernel(
     window,
     anchor,
     sqnorm,
@@ -260,7 +264,13 @@ def _step_envs(
     env_lo,
     env_hi,
 ):
-    """:func:`step_kernel` for envs ``env_lo..env_hi-1``, with its own scratch."""
+    """One step of envs ``env_lo..env_hi-1``, in place; see :func:`incremental.step`.
+
+    State arrays as :class:`incremental.SlidingState` (float64, int64 for
+    ``start`` and ``length``), ``z`` ``[N, d]`` float64, ``active`` ``[N]``
+    bool. ``reward[n]`` gets the divergence, ``refreshed[n]`` the number of
+    rows recomputed exactly because of their error bound.
+    """
     dim, width = window.shape[1:]
     cx = 0.5 / (sigma * sigma)
     cy = 0.5 / (sigma_y * sigma_y)
@@ -276,6 +286,9 @@ def _step_envs(
     stale_halves = np.empty(width, dtype=np.int64)
     stale_group = np.empty(width, dtype=np.int64)
     logs = np.empty((4, width + 1))  # reward terms that need the log domain
+    lin = np.empty(4)  # ... and those summed as plain floats
+    count = np.empty(4, dtype=np.int64)
+    total = np.empty(4)
     zc = np.empty(dim)
     for n in range(env_lo, env_hi):
         reward[n] = 0.0
@@ -440,8 +453,8 @@ def _step_envs(
         # The divergence (log S_f - log X_fc) + (log S_c - log X_cf): the terms
         # of plain rows as ratios (A^F >= 1 on F rows, A^C >= 1 on C rows), the
         # others as logs. Groups: 0 S_f, 1 X_fc (F rows), 2 S_c, 3 X_cf (C rows).
-        lin = np.zeros(4)
-        count = np.zeros(4, dtype=np.int64)
+        lin[:] = 0.0
+        count[:] = 0
         for a in range(L2):
             j = _slot(s1, a, width)
             g = 0 if a < nf2 else 2
@@ -457,45 +470,12 @@ def _step_envs(
             else:
                 logs[g + 1, count[g + 1]] = _term(ms, sc, b_other, other, own, j)
                 count[g + 1] += 1
-        total = np.empty(4)
         for g in range(4):
             if lin[g] > 0.0:
                 logs[g, count[g]] = math.log(lin[g])
                 count[g] += 1
             total[g] = _lse(logs[g], 0, count[g])
         reward[n] = (total[0] - total[1]) + (total[2] - total[3])
-
-
-@njit(cache=True, error_model="numpy")
-def step_kernel(
-    window,
-    anchor,
-    sqnorm,
-    start,
-    length,
-    mant,
-    scale,
-    err,
-    z,
-    active,
-    x_dim,
-    sigma,
-    sigma_y,
-    rtol,
-    reward,
-    refreshed,
-):
-    """One step of every env, in place; see :func:`incremental.step`.
-
-    State arrays as :class:`incremental.SlidingState` (float64, int64 for
-    ``start`` and ``length``), ``z`` ``[N, d]`` float64, ``active`` ``[N]``
-    bool. ``reward[n]`` gets the divergence, ``refreshed[n]`` the number of
-    rows recomputed exactly because of their error bound.
-    """
-    _step_envs(
-        window, anchor, sqnorm, start, length, mant, scale, err, z, active,
-        x_dim, sigma, sigma_y, rtol, reward, refreshed, 0, window.shape[0],
-    )  # fmt: skip
 
 
 @njit(cache=True, error_model="numpy", parallel=True)
@@ -521,7 +501,7 @@ def step_kernel_parallel(
     """:func:`step_kernel` with the envs split into ``n_chunks`` parallel chunks."""
     n_envs = window.shape[0]
     for c in prange(n_chunks):
-        _step_envs(
+        step_kernel(
             window, anchor, sqnorm, start, length, mant, scale, err, z, active,
             x_dim, sigma, sigma_y, rtol, reward, refreshed,
             c * n_envs // n_chunks, (c + 1) * n_envs // n_chunks,

@@ -478,5 +478,5 @@ class KernelStepper:
             kernel.set_threads(threads)
             kernel.step_kernel_parallel(*args, threads)
         else:
-            kernel.step_kernel(*args)
+            kernel.step_kernel(*args, 0, n_envs)
         return reward
