@@ -3,15 +3,17 @@
 # the random policy with the same budget, seeds 0-2. The paper trains 1,000,000
 # frames; this 2-core CPU machine runs PPO at tens of frames/s, so the budget
 # here is FRAMES (default 32,000: 8 PPO batches of 4 envs x 1,000 steps).
-# Writes results/mujoco/<env>-<method>-seed<S>/ (full checkpoints and all
-# policies but the final one removed) and results/mujoco/summary.{json,md}.
+# Writes $OUT/<env>-<method>-seed<S>/ (OUT defaults to results/mujoco; full
+# checkpoints and all policies but the final one removed) and
+# $OUT/summary.{json,md}.
 # Finished runs are skipped, so a second call completes an interrupted sweep.
 #   bash scripts/mujoco.sh            # or: FRAMES=16000 bash scripts/mujoco.sh
+#   FRAMES=250000 OUT=results/mujoco-250k bash scripts/mujoco.sh
 # STREAM=ppo or STREAM=random runs only that method, SEEDS="1 2" only those
 # seeds (sweeps side by side; never two on the same runs).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-out=results/mujoco
+out=${OUT:-results/mujoco}
 frames=${FRAMES:-32000}
 stream=${STREAM:-all}
 seeds=${SEEDS:-0 1 2}
@@ -35,7 +37,7 @@ for seed in $seeds; do
   done
 done
 if [[ "$stream" == all ]]; then
-  python scripts/summarize.py "$out" "bash scripts/mujoco.sh (FRAMES=$frames)" \
+  python scripts/summarize.py "$out" "FRAMES=$frames OUT=$out bash scripts/mujoco.sh" \
     --note "PPO (Table 3) vs uniform random actions, $frames frames per run (the paper: 1,000,000), 10,000-step evaluation."
   for env in hopper halfcheetah ant; do
     python scripts/compare_figures.py "$out" "$env" --seed 0

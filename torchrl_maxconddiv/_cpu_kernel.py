@@ -158,7 +158,7 @@ def _lse(values, lo, hi):
     return top + math.log(acc)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", fastmath={"reassoc", "nsz"})
 def _exact_sums(
     log_k, log_kl, e_k, e_kl, s1, n_valid, n_former, mant, scale, err, j, halves=3
 ):
@@ -233,6 +233,85 @@ def _update(mant, scale, err, c, j, on_sub, l_sub, e_sub, on_add, l_add, e_add, 
 
 
 @njit(cache=True, error_model="numpy")
+def _plain_updates(ms, sc, er, lo, hi, f_sub, e_sub, f_add, e_add, eps_t):
+    """:func:`_update` of one sum on rows ``lo..hi-1`` whose scale is 0.
+
+    ``ms``, ``sc``, ``er`` are the sum's ``[W]`` rows; ``f_sub`` and ``f_add``
+    (1.0 or 0.0) say whether ``e_sub`` is taken out and ``e_add`` put in.
+    Branch-free, so vectorised; the arithmetic is :func:`_update`'s plain case
+    (a term with flag 0 changes nothing). Sums on a log scale are left as they
+    are; returns their count.
+    """
+    n_log = 0
+    for j in range(uintp(lo), uintp(hi)):
+        m, e = ms[j], er[j]
+        m1 = m - f_sub * e_sub[j]
+        e1 = e + f_sub * (eps_t * e_sub[j] + _EPS * abs(m1))
+        m2 = m1 + f_add * e_add[j]
+        e2 = e1 + f_add * (eps_t * e_add[j] + _EPS * m2)
+        plain = sc[j] == 0.0
+        ms[j] = m2 if plain else m
+        er[j] = e2 if plain else e
+        n_log += 0 if plain else 1
+    return n_log
+
+
+@njit(cache=True, error_model="numpy")
+def _stale_flags(ms, sc, er, lo, hi, former, rtol, flags):
+    """``flags[j]``: the halves (bit 1 F, bit 2 C) whose sums of row ``j`` have
+    an error bound past ``rtol`` (F only if ``former``), rows ``lo..hi-1``.
+
+    Vectorised. Returns the number of flagged rows and of plain sums below
+    ``exp(LINEAR_MIN)`` (which move to their log scale).
+    """
+    n_flagged = 0
+    n_tiny = 0
+    f_on = 1 if former else 0
+    for j in range(uintp(lo), uintp(hi)):
+        s_f = (er[0, j] > rtol * ms[0, j]) | (er[2, j] > rtol * ms[2, j])
+        s_c = (er[1, j] > rtol * ms[1, j]) | (er[3, j] > rtol * ms[3, j])
+        h = f_on * (1 if s_f else 0) + (2 if s_c else 0)
+        flags[j] = h
+        n_flagged += 1 if h else 0
+        for c in range(4):
+            m = ms[c, j]
+            n_tiny += 1 if sc[c, j] == 0.0 and 0.0 < m < _LINEAR_TINY else 0
+    return n_flagged, n_tiny
+
+
+@njit(cache=True, error_model="numpy", fastmath={"reassoc", "nsz"})
+def _plain_reward_sums(ms, sc, lo, hi, former, lin):
+    """Adds rows ``lo..hi-1``'s plain reward ratios to ``lin`` (F rows if
+    ``former``, else C rows; see the divergence in :func:`step_kernel`).
+
+    Vectorised (re-associated sums). Returns the number of sums not on scale 0
+    in these rows: if any, the caller takes its scalar path instead.
+    """
+    own, other = (0, 1) if former else (1, 0)
+    g = 0 if former else 2
+    s_own = 0.0
+    s_other = 0.0
+    n_log = 0
+    for j in range(uintp(lo), uintp(hi)):
+        a_own = ms[own, j]
+        s_own += ms[own + 2, j] / (a_own * a_own)
+        s_other += ms[other + 2, j] / (ms[other, j] * a_own)
+        for c in range(4):
+            n_log += 0 if sc[c, j] == 0.0 else 1
+    lin[g] += s_own
+    lin[g + 1] += s_other
+    return n_log
+
+
+@njit(cache=True, error_model="numpy", fastmath={"reassoc", "nsz", "nnan", "ninf"})
+def _max_range(values, lo, hi, top):
+    """max(top, values[lo:hi]) of finite values; vectorised."""
+    for j in range(uintp(lo), uintp(hi)):
+        top = max(top, values[j])
+    return top
+
+
+@njit(cache=True, error_model="numpy")
 def _term(ms, sc, b, a1, a2, j):
     """log(B / (A1 A2)) of row ``j``'s sums (any scales)."""
     return (
@@ -285,6 +364,7 @@ def step_kernel(
     stale = np.empty(width, dtype=np.int64)
     stale_halves = np.empty(width, dtype=np.int64)
     stale_group = np.empty(width, dtype=np.int64)
+    flags = np.empty(width, dtype=np.int64)  # stale halves, by slot
     logs = np.empty((4, width + 1))  # reward terms that need the log domain
     lin = np.empty(4)  # ... and those summed as plain floats
     count = np.empty(4, dtype=np.int64)
@@ -318,10 +398,9 @@ def step_kernel(
                 zy += zc[k] * zc[k]
         # relative error of one kernel term (the torch step's bound)
         mx, my = zx, zy
-        for a in range(L):
-            j = _slot(s, a, width)
-            mx = max(mx, sqnorm[n, 0, j])
-            my = max(my, sqnorm[n, 1, j])
+        for lo, hi in _ranges(s, 0, L, width):
+            mx = _max_range(sqnorm[n, 0], lo, hi, mx)
+            my = _max_range(sqnorm[n, 1], lo, hi, my)
         eps_t = 4 * _EPS * (1.0 + 2 * cx * mx + 2 * cy * my)
 
         # kernel rows of o (leaving), m (moving C -> F), p (new) over ages < L1
@@ -333,18 +412,38 @@ def step_kernel(
             win, queries, s1, L1, x_dim, cx, cy, sq, log_k, log_kl, e_k, e_kl, bits
         )
 
-        # every remaining row but m: o leaves F, m moves C -> F, p enters C
-        for a in range(L1):
+        # every remaining row: o leaves F, m moves C -> F, p enters C (row m's
+        # own sums are recomputed below). Plain sums vectorised, then those on
+        # a log scale (rare: far-apart data) one by one.
+        f_o = 1.0 if full else 0.0
+        f_m = 1.0 if move else 0.0
+        n_log = 0
+        for lo, hi in _ranges(s1, 0, L1, width):
+            n_log += _plain_updates(
+                ms[0], sc[0], er[0], lo, hi, f_o, e_k[0], f_m, e_k[1], eps_t
+            )
+            n_log += _plain_updates(
+                ms[1], sc[1], er[1], lo, hi, f_m, e_k[1], 1.0, e_k[2], eps_t
+            )
+            n_log += _plain_updates(
+                ms[2], sc[2], er[2], lo, hi, f_o, e_kl[0], f_m, e_kl[1], eps_t
+            )
+            n_log += _plain_updates(
+                ms[3], sc[3], er[3], lo, hi, f_m, e_kl[1], 1.0, e_kl[2], eps_t
+            )
+        for a in range(L1 if n_log else 0):
             j = _slot(s1, a, width)
-            if move and j == slot_m:
-                continue
             lko, lklo, eko, eklo = log_k[0, j], log_kl[0, j], e_k[0, j], e_kl[0, j]
             lkm, lklm, ekm, eklm = log_k[1, j], log_kl[1, j], e_k[1, j], e_kl[1, j]
             lkp, lklp, ekp, eklp = log_k[2, j], log_kl[2, j], e_k[2, j], e_kl[2, j]
-            _update(ms, sc, er, 0, j, full, lko, eko, move, lkm, ekm, eps_t)
-            _update(ms, sc, er, 1, j, move, lkm, ekm, True, lkp, ekp, eps_t)
-            _update(ms, sc, er, 2, j, full, lklo, eklo, move, lklm, eklm, eps_t)
-            _update(ms, sc, er, 3, j, move, lklm, eklm, True, lklp, eklp, eps_t)
+            if sc[0, j] != 0.0:
+                _update(ms, sc, er, 0, j, full, lko, eko, move, lkm, ekm, eps_t)
+            if sc[1, j] != 0.0:
+                _update(ms, sc, er, 1, j, move, lkm, ekm, True, lkp, ekp, eps_t)
+            if sc[2, j] != 0.0:
+                _update(ms, sc, er, 2, j, full, lklo, eklo, move, lklm, eklm, eps_t)
+            if sc[3, j] != 0.0:
+                _update(ms, sc, er, 3, j, move, lklm, eklm, True, lklp, eklp, eps_t)
 
         # rows p and m exactly, over the new ages 0..L2-1 (p is age L1): the
         # kernel rows hold stale values at slot p (o, or nothing), replaced here
@@ -375,16 +474,16 @@ def step_kernel(
 
         # Rows whose error bound grew past rtol (cancellation) are recomputed;
         # a plain sum that shrank below exp(LINEAR_MIN) takes its log scale.
-        n_stale = 0
-        c_lo, c_step = (0, 1) if nf2 > 0 else (1, 2)  # an empty F needs no sums
-        for a in range(L2):
+        # (Flags vectorised; rows collected one by one only if there are any.)
+        n_stale = n_flagged = n_tiny = 0
+        for lo, hi in _ranges(s1, 0, L2, width):  # an empty F needs no sums
+            nfl, nti = _stale_flags(ms, sc, er, lo, hi, nf2 > 0, rtol, flags)
+            n_flagged += nfl
+            n_tiny += nti
+        for a in range(L2 if n_flagged or n_tiny else 0):
             j = _slot(s1, a, width)
-            halves = 0
-            for c in range(c_lo, 4, c_step):
-                if er[c, j] > rtol * ms[c, j]:
-                    halves |= 1 << (c % 2)
-            if halves:
-                stale[n_stale], stale_halves[n_stale] = j, halves
+            if flags[j]:
+                stale[n_stale], stale_halves[n_stale] = j, flags[j]
                 n_stale += 1
                 continue
             for c in range(4):
@@ -455,7 +554,14 @@ def step_kernel(
         # others as logs. Groups: 0 S_f, 1 X_fc (F rows), 2 S_c, 3 X_cf (C rows).
         lin[:] = 0.0
         count[:] = 0
-        for a in range(L2):
+        n_log = 0
+        for lo, hi in _ranges(s1, 0, nf2, width):
+            n_log += _plain_reward_sums(ms, sc, lo, hi, True, lin)
+        for lo, hi in _ranges(s1, nf2, L2, width):
+            n_log += _plain_reward_sums(ms, sc, lo, hi, False, lin)
+        if n_log:  # some sums on a log scale: term by term
+            lin[:] = 0.0
+        for a in range(L2 if n_log else 0):
             j = _slot(s1, a, width)
             g = 0 if a < nf2 else 2
             own, other = (0, 1) if g == 0 else (1, 0)  # A of its half, the other
