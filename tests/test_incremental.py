@@ -239,6 +239,53 @@ class TestCpuKernel:
         other, _ = inc.step(new, z[:, 2], 3, 1.0, 1.0)  # not in place
         assert other.window is not new.window and new.length.tolist() == [2, 2]
 
+    def test_step_transitions_equals_the_exact_rewards(self):
+        # the transform's path: parts in float32 / int64, ends and masks applied
+        z, done = random_rollout(3, 160, 3, 2, seed=15, p_done=0.03, p_jump=0.05)
+        gen = torch.Generator().manual_seed(16)
+        mask = torch.rand(3, 160, generator=gen) < 0.8
+        state = inc.init_state(3, 12, z.shape[-1])
+        stepper = inc.KernelStepper(state)
+        got = torch.zeros(3, 160, dtype=torch.float64)
+        for t in range(160):
+            s_t, a_t, s_next = z[:, t, :3].float(), z[:, t, 3:5], z[:, t, 5:]
+            reward = stepper.step_transitions(
+                s_t, a_t, s_next, 1.0, 0.7, ended=done[:, t], step_mask=mask[:, t]
+            )
+            got[:, t] = torch.from_numpy(reward)
+        # the reference: each env's own sequence of the steps it took
+        for b in range(3):
+            steps = mask[b].nonzero().squeeze(-1)
+            zb = z[b : b + 1, steps].clone()
+            zb[..., :3] = zb[..., :3].float().double()
+            expected = exact_rewards(zb, done[b : b + 1, steps], 5, 12, 1.0, 0.7)
+            torch.testing.assert_close(got[b, steps], expected[0], rtol=1e-6, atol=1e-9)
+            assert (got[b, ~mask[b]] == 0).all()
+
+    def test_step_transitions_leaves_the_state_on_non_finite_input(self):
+        z, _ = random_rollout(2, 6, 2, 1, seed=17)
+        state = inc.init_state(2, 4, z.shape[-1])
+        stepper = inc.KernelStepper(state)
+        for t in range(5):
+            stepper.step_transitions(z[:, t, :2], z[:, t, 2:3], z[:, t, 3:], 1.0, 1.0)
+        kept = [t.clone() for t in state]
+        for bad in (float("nan"), float("inf")):
+            a_t = z[:, 5, 2:3].clone()
+            a_t[1, 0] = bad
+            assert (
+                stepper.step_transitions(z[:, 5, :2], a_t, z[:, 5, 3:], 1.0, 1.0)
+                is None
+            )
+            assert all(torch.equal(a, b) for a, b in zip(kept, state, strict=True))
+
+    def test_step_transitions_checks_shapes(self):
+        stepper = inc.KernelStepper(inc.init_state(2, 4, 5))
+        s, a = torch.randn(2, 2), torch.randn(2, 1)
+        with pytest.raises(ValueError, match="5 columns"):
+            stepper.step_transitions(s, a, torch.randn(2, 3), 1.0, 1.0)
+        with pytest.raises(ValueError, match=r"\[2, \.\]"):
+            stepper.step_transitions(s[:1], a[:1], s[:1], 1.0, 1.0)
+
     @settings(max_examples=40, deadline=None)
     @given(
         values=st.lists(st.floats(-699.99, 0.0), min_size=1, max_size=70),

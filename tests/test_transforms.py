@@ -439,6 +439,27 @@ class TestMaxCondDivTransform:
             ]
         torch.testing.assert_close(rewards["exact"], rewards["incremental"])
 
+    def test_kernel_path_equals_the_general_path(self, monkeypatch):
+        # On CPU steps go straight from the tensordicts to the kernel; the
+        # general path (cat, checks, torch bookkeeping) must give the same.
+        rewards, calls = {}, []
+        original = MaxCondDivTransform._kernel_step
+        for path in ("kernel", "general"):
+            if path == "general":
+                monkeypatch.setattr(
+                    MaxCondDivTransform, "_kernel_step", lambda *a: calls.append(1)
+                )
+            env = make_batched(SerialEnv, False)
+            env.set_seed(0)
+            torch.manual_seed(0)
+            data = env.rollout(30, break_when_any_done=False)
+            rewards[path] = data["next", "intrinsic_reward"]
+            env.close()
+        monkeypatch.setattr(MaxCondDivTransform, "_kernel_step", original)
+        assert len(calls) == 30 and data["next", "done"].any()
+        assert torch.equal(rewards["kernel"], rewards["general"])
+        assert_matches_reference(data)
+
     @pytest.mark.slow
     def test_compiled_step_matches_reference(self):
         env = TransformedEnv(

@@ -614,6 +614,27 @@ def step_kernel_parallel(
         )  # fmt: skip
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _put(z, col, part):
+    finite = True
+    for n in range(part.shape[0]):
+        for k in range(part.shape[1]):
+            v = np.float64(part[n, k])
+            finite &= math.isfinite(v)
+            z[n, col + k] = v
+    return finite
+
+
+@njit(cache=True, error_model="numpy")
+def gather(z, s_t, a_t, s_next):
+    """``z[n] = (s_t, a_t, s_{t+1})`` of env ``n`` in float64, from ``[N, .]``
+    arrays of any numeric dtypes; False (``z`` then partly written) if a value
+    is NaN or infinite. One pass instead of a cat, a cast and a check."""
+    finite = _put(z, 0, s_t)
+    finite &= _put(z, s_t.shape[1], a_t)
+    return _put(z, s_t.shape[1] + a_t.shape[1], s_next) & finite
+
+
 def max_threads() -> int:
     """Threads numba may use (``NUMBA_NUM_THREADS``, the cores by default)."""
     return numba.config.NUMBA_NUM_THREADS

@@ -436,6 +436,11 @@ class KernelStepper:
         n_envs = state.window.shape[0]
         self._everyone = np.ones(n_envs, dtype=bool)
         self._refreshed = np.empty(n_envs, dtype=np.int64)
+        self._z = np.empty(state.window.shape[:2])  # for step_transitions
+        self._length = self._arrays[SlidingState._fields.index("length")]
+        from torchrl_maxconddiv import _cpu_kernel  # imports this module
+
+        self._kernel = _cpu_kernel
 
     @property
     def refreshed(self) -> np.ndarray:
@@ -471,12 +476,64 @@ class KernelStepper:
             reward.numpy(),
             self._refreshed,
         )
-        from torchrl_maxconddiv import _cpu_kernel as kernel
+        self._run(args)
+        return reward
 
+    def step_transitions(
+        self,
+        s_t: Tensor,
+        a_t: Tensor,
+        s_next: Tensor,
+        sigma: float,
+        sigma_y: float,
+        ended: Tensor | None = None,
+        step_mask: Tensor | None = None,
+        rtol: float = 1e-9,
+    ) -> np.ndarray | None:
+        """One step from the transition's parts, then empties the ``ended`` windows.
+
+        The per-env-step path of :class:`MaxCondDivTransform`: ``s_t``, ``a_t``,
+        ``s_next`` are ``[N, .]`` CPU tensors of any numeric dtypes, gathered
+        into a float64 ``z`` and checked in one compiled pass; ``ended`` and
+        ``step_mask`` are ``[N]`` bool (``ended`` counts where the env
+        stepped). Returns the rewards ``[N]`` (float64), or ``None``, with the
+        state untouched, if a value is NaN or infinite.
+        """
+        z = self._z
+        n_envs, dim = z.shape
+        shapes = [tuple(t.shape) for t in (s_t, a_t, s_next)]
+        if (
+            any(len(sh) != 2 or sh[0] != n_envs for sh in shapes)
+            or sum(sh[1] for sh in shapes) != dim
+        ):
+            raise ValueError(
+                f"step_transitions: s_t, a_t, s_next must be [{n_envs}, .] with "
+                f"{dim} columns together (the state's d), got shapes {shapes}."
+            )
+        if not self._kernel.gather(
+            z, s_t.detach().numpy(), a_t.detach().numpy(), s_next.detach().numpy()
+        ):
+            return None
+        active = self._everyone if step_mask is None else step_mask.numpy()
+        reward = np.empty(n_envs)
+        x_dim = s_t.shape[1] + a_t.shape[1]
+        self._run(
+            (*self._arrays, z, active, x_dim, float(sigma), float(sigma_y))
+            + (float(rtol), reward, self._refreshed)
+        )
+        if ended is not None:
+            ended = ended.numpy()
+            if step_mask is not None:
+                ended = ended & active
+            self._length[ended] = 0
+        return reward
+
+    def _run(self, args: tuple) -> None:
+        kernel = self._kernel
+        n_envs = self._everyone.shape[0]
         threads = min(torch.get_num_threads(), n_envs, kernel.max_threads())
         if threads > 1:
             kernel.set_threads(threads)
             kernel.step_kernel_parallel(*args, threads)
         else:
             kernel.step_kernel(*args, 0, n_envs)
-        return reward

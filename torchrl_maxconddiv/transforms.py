@@ -33,6 +33,10 @@ def _all_finite(t: Tensor) -> bool:
     return bool(torch.isfinite(t).all())
 
 
+# action dtypes the CPU kernel's gather reads as they are (others are cast first)
+_GATHERED = (torch.float64, torch.float32, torch.int64, torch.int32, torch.uint8)
+
+
 @functools.cache
 def _compiled_step():
     """The incremental step through torch.compile, built once per process."""
@@ -341,7 +345,7 @@ class MaxCondDivTransform(Transform):
     )
 
     def _state(
-        self, z: Tensor, batch_shape: torch.Size
+        self, dim: int, device: torch.device, batch_shape: torch.Size
     ) -> tuple[inc.SlidingState, inc.KernelStepper | None]:
         """The window state as ``[N, ...]`` views of the buffers, and the CPU
         kernel bound to them (``None`` off CPU or with ``compile``).
@@ -352,7 +356,7 @@ class MaxCondDivTransform(Transform):
         gives it its own copies, so that no other transform sees them change.
         """
         width = 2 * self.tau
-        shape = torch.Size((*batch_shape, z.shape[-1], width))
+        shape = torch.Size((*batch_shape, dim, width))
         if self._window.shape != shape:
             if self._window_len.any():
                 raise RuntimeError(
@@ -363,9 +367,7 @@ class MaxCondDivTransform(Transform):
                     "reset_window() first."
                 )
             # nothing is held yet (or every window is empty): (re)shape freely
-            fresh = inc.init_state(
-                batch_shape.numel(), width, z.shape[-1], device=z.device
-            )
+            fresh = inc.init_state(batch_shape.numel(), width, dim, device=device)
             for name, value in zip(self._STATE, fresh, strict=True):
                 setattr(self, name, value.reshape((*batch_shape, *value.shape[1:])))
         elif self._owns_buffers():
@@ -472,11 +474,15 @@ class MaxCondDivTransform(Transform):
         if mask is not None:
             ended = ended & mask
         if not _all_finite(reward):  # finite inputs never get here
-            raise RuntimeError(
-                "MaxCondDivTransform computed a non-finite intrinsic reward from "
-                "finite inputs; please report this with the window that produced it."
-            )
+            self._raise_nonfinite_reward()
         return inc.end_episodes(state, ended, inplace=True), reward
+
+    @staticmethod
+    def _raise_nonfinite_reward():
+        raise RuntimeError(
+            "MaxCondDivTransform computed a non-finite intrinsic reward from "
+            "finite inputs; please report this with the window that produced it."
+        )
 
     def _done(self, next_tensordict: TensorDictBase) -> Tensor:
         done = next_tensordict.get(self.done_key, None)
@@ -515,8 +521,12 @@ class MaxCondDivTransform(Transform):
         self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
     ) -> TensorDictBase:
         batch_shape = next_tensordict.batch_size
+        if self.method == "incremental" and not self.compile:
+            reward = self._kernel_step(tensordict, next_tensordict, batch_shape)
+            if reward is not None:
+                return self._write(next_tensordict, reward)
         z, x_dim = self._transitions(tensordict, next_tensordict)
-        held, stepper = self._state(z, batch_shape)
+        held, stepper = self._state(z.shape[-1], z.device, batch_shape)
         state, reward = self._advance(
             held,
             z,
@@ -527,6 +537,46 @@ class MaxCondDivTransform(Transform):
         )
         self._store(state, held)
         return self._write(next_tensordict, reward.reshape(batch_shape))
+
+    def _kernel_step(
+        self,
+        tensordict: TensorDictBase,
+        next_tensordict: TensorDictBase,
+        batch_shape: torch.Size,
+    ) -> Tensor | None:
+        """The step on the CPU kernel straight from the tensordicts' tensors (no
+        cat, cast or torch bookkeeping per step); ``None`` where it does not
+        apply (a state off CPU or not float64), for the general path."""
+        s_t = self._features(tensordict, "root")
+        if s_t.device.type != "cpu":
+            return None
+        a_t = self._action(tensordict)
+        s_next = self._features(next_tensordict, "next")
+        dim = s_t.shape[-1] + a_t.shape[-1] + s_next.shape[-1]
+        _, stepper = self._state(dim, s_t.device, batch_shape)
+        if stepper is None:
+            return None
+        done = self._done(next_tensordict)
+        mask = tensordict.get("_step", None)
+        n = batch_shape.numel()
+        if len(batch_shape) != 1:
+            s_t, a_t, s_next = (t.reshape(n, -1) for t in (s_t, a_t, s_next))
+        if a_t.dtype not in _GATHERED:
+            a_t = a_t.to(torch.float64)
+        reward = stepper.step_transitions(
+            s_t,
+            a_t,
+            s_next,
+            self.sigma,
+            self.sigma_y,
+            ended=done.reshape(n, -1).any(-1),
+            step_mask=None if mask is None else mask.reshape(n, -1).any(-1),
+        )
+        if reward is None:
+            self._raise_nonfinite(s_t, a_t, s_next)
+        if not np.isfinite(reward).all():  # finite inputs never get here
+            self._raise_nonfinite_reward()
+        return torch.from_numpy(reward).reshape(batch_shape)
 
     def _reset(
         self, tensordict: TensorDictBase | None, tensordict_reset: TensorDictBase
@@ -701,7 +751,7 @@ class MaxCondDivPostProc(MaxCondDivTransform):
         if self._window_len.shape != (n_rows,) and self._window_len.any():
             raise self._mismatch(self._window_len.numel(), n_rows)
         batch_shape = torch.Size([n_rows])
-        held, stepper = self._state(z[:, 0], batch_shape)
+        held, stepper = self._state(z.shape[-1], z.device, batch_shape)
         state, rewards = held, []
         for t in range(z.shape[1]):
             state, reward = self._advance(
