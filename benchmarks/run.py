@@ -74,21 +74,33 @@ def machine() -> dict:
 
 
 def timeit(fn, min_time: float, min_reps: int = 3, blocks: int = 5) -> float:
-    """Seconds per call: the best of ``blocks`` blocks of calls, each filling
-    ``min_time / blocks`` (at least ``min_reps`` calls over all blocks).
+    """Seconds per call of ``fn`` alone: :func:`timeit_interleaved` of one."""
+    return timeit_interleaved({"fn": fn}, min_time, min_reps, blocks)["fn"]
 
-    The best block, not the mean: this shared 2-core machine has bursts of
-    other load that a mean would charge to whichever figure was running.
+
+def timeit_interleaved(
+    fns: dict, min_time: float, min_reps: int = 3, blocks: int = 10
+) -> dict:
+    """Seconds per call of each function, measured in alternation: ``blocks``
+    rounds, each running every function for ``min_time / blocks`` (at least
+    ``min_reps`` calls over all rounds); each gets its best round.
+
+    This shared 2-core VM runs 1.5-2x slower for seconds at a time: a figure
+    measured after another would carry such a swing into their ratio. In
+    alternation every figure sees the same phases, and the best round of each
+    is from the quietest.
     """
-    fn()
-    best = float("inf")
+    for fn in fns.values():
+        fn()  # warm-up (compilation, first-call allocations)
+    best = dict.fromkeys(fns, float("inf"))
     per_block = max(1, -(-min_reps // blocks))
     for _ in range(blocks):
-        reps, start = 0, time.perf_counter()
-        while reps < per_block or time.perf_counter() - start < min_time / blocks:
-            fn()
-            reps += 1
-        best = min(best, (time.perf_counter() - start) / reps)
+        for name, fn in fns.items():
+            reps, start = 0, time.perf_counter()
+            while reps < per_block or time.perf_counter() - start < min_time / blocks:
+                fn()
+                reps += 1
+            best[name] = min(best[name], (time.perf_counter() - start) / reps)
     return best
 
 
@@ -149,26 +161,30 @@ def step_tds(z: torch.Tensor, ds: int, da: int, device: str):
     return root, nxt
 
 
-def bench_step_costs(quick: bool, device: str) -> list[dict]:
+def bench_step_costs(
+    quick: bool,
+    device: str,
+    envs=tuple(ENV_DIMS),
+    widths=WIDTHS,
+    batches=None,
+) -> list[dict]:
     rows = []
-    min_time = 0.05 if quick else 0.3
-    batches = (1, 16) if quick else BATCHES
-    data = {
-        env: env_transitions(env, max(batches), max(WIDTHS) + 64) for env in ENV_DIMS
-    }
-    for env, (ds, da) in ENV_DIMS.items():
-        for width in WIDTHS:
+    min_time = 0.1 if quick else 1.0  # per figure, over its interleaved rounds
+    batches = batches or ((1, 16) if quick else BATCHES)
+    data = {env: env_transitions(env, max(batches), max(widths) + 64) for env in envs}
+    for env in envs:
+        ds, da = ENV_DIMS[env]
+        for width in widths:
             for b in batches:
                 z = data[env][: width + 64, :b].to(device)
                 x_dim = ds + da
                 w = z[-width:].transpose(0, 1)  # [B, W, d], the last full window
                 half = width // 2
+                fns = {}
 
                 wx = w[..., :x_dim].double().cpu().numpy()
                 wy = w[..., x_dim:].double().cpu().numpy()
-                t_naive = timeit(
-                    lambda wx=wx, wy=wy: paper_step(wx, wy, 1.0), min_time, 1
-                )
+                fns["naive"] = lambda wx=wx, wy=wy: paper_step(wx, wy, 1.0)
 
                 def exact(w=w, x_dim=x_dim, half=half):
                     return ccsd(
@@ -178,18 +194,16 @@ def bench_step_costs(quick: bool, device: str) -> list[dict]:
                         w[:, half:, x_dim:],
                     )
 
-                t_exact = timeit(exact, min_time)
+                fns["exact"] = exact
 
-                step_costs = {}
                 for backend in ("torch", "cpu_kernel"):
                     if backend == "cpu_kernel" and device != "cpu":
-                        step_costs[backend] = None
                         continue
                     state = inc.init_state(b, width, 2 * ds + da, device=device)
                     zd = z.double()
                     for t in range(width):
                         state, _ = inc.step(state, zd[t], x_dim, 1.0, 1.0, inplace=True)
-                    steps = iter(list(zd[width:]) * 10_000)
+                    steps = iter(list(zd[width:]) * 100_000)
 
                     def inc_step(
                         state=state, steps=steps, backend=backend, x_dim=x_dim
@@ -204,46 +218,42 @@ def bench_step_costs(quick: bool, device: str) -> list[dict]:
                             backend=backend,
                         )
 
-                    step_costs[backend] = timeit(inc_step, min_time)
+                    fns[f"step_{backend}"] = inc_step
 
                 # each step writes its reward into its own next TensorDict (no
                 # clone in the timed call: the env gives a fresh one each step)
-                transform = MaxCondDivTransform(tau=half, sigma=1.0).to(device)
                 tds = [step_tds(z[t], ds, da, device) for t in range(z.shape[0])]
-                for root, nxt in tds[:width]:
-                    transform._step(root, nxt)
-                cursor = iter(tds[width:] * 10_000)
-
-                def transform_step(transform=transform, cursor=cursor):
-                    root, nxt = next(cursor)
-                    transform._step(root, nxt)
-
-                t_transform = timeit(transform_step, min_time)
-
-                t_compiled = None
+                variants = {"transform": False}
                 if env == "HalfCheetah" and width == 400 and b in (1, 16):
-                    compiled = MaxCondDivTransform(tau=half, sigma=1.0, compile=True)
-                    compiled = compiled.to(device)
+                    variants["compiled"] = True  # each costs a compilation
+                for name, compile_ in variants.items():
+                    transform = MaxCondDivTransform(
+                        tau=half, sigma=1.0, compile=compile_
+                    ).to(device)
                     for root, nxt in tds[:width]:
-                        compiled._step(root, nxt)
-                    cursor_c = iter(tds[width:] * 10_000)
+                        transform._step(root, nxt)
+                    cursor = iter(tds[width:] * 100_000)
 
-                    def compiled_step(compiled=compiled, cursor=cursor_c):
+                    def transform_step(transform=transform, cursor=cursor):
                         root, nxt = next(cursor)
-                        compiled._step(root, nxt)
+                        transform._step(root, nxt)
 
-                    t_compiled = timeit(compiled_step, min_time)
+                    fns[name] = transform_step
 
                 rnd = RNDTransform(
                     nn.Sequential(nn.Linear(ds, 64), nn.ReLU(), nn.Linear(64, 64)),
                     nn.Sequential(nn.Linear(ds, 64), nn.ReLU(), nn.Linear(64, 64)),
                 ).to(device)
                 root, nxt = tds[-1]
+                fns["rnd"] = lambda rnd=rnd, root=root, nxt=nxt: rnd._step(root, nxt)
 
-                def rnd_step(rnd=rnd, root=root, nxt=nxt):
-                    rnd._step(root, nxt)
+                t = timeit_interleaved(fns, min_time, min_reps=2)
 
-                t_rnd = timeit(rnd_step, min_time)
+                def per_env(name, t=t, b=b):
+                    return 1e3 * t[name] / b if name in t else None
+
+                def ratio(name, t=t):
+                    return t["naive"] / t[name] if name in t else None
 
                 state_bytes = sum(
                     t.numel() * t.element_size()
@@ -255,22 +265,17 @@ def bench_step_costs(quick: bool, device: str) -> list[dict]:
                         "d": f"{x_dim}+{ds}",
                         "2tau": width,
                         "B": b,
-                        "naive_ms": 1e3 * t_naive / b,
-                        "exact_ms": 1e3 * t_exact / b,
-                        "step_torch_ms": 1e3 * step_costs["torch"] / b,
-                        "step_kernel_ms": None
-                        if step_costs["cpu_kernel"] is None
-                        else 1e3 * step_costs["cpu_kernel"] / b,
-                        "transform_ms": 1e3 * t_transform / b,
-                        "compiled_ms": None
-                        if t_compiled is None
-                        else 1e3 * t_compiled / b,
-                        "rnd_ms": 1e3 * t_rnd / b,
-                        "naive/transform": t_naive / t_transform,
-                        "naive/exact": t_naive / t_exact,
-                        "naive/compiled": None
-                        if t_compiled is None
-                        else t_naive / t_compiled,
+                        "naive_ms": per_env("naive"),
+                        "exact_ms": per_env("exact"),
+                        "step_torch_ms": per_env("step_torch"),
+                        "step_kernel_ms": per_env("step_cpu_kernel"),
+                        "transform_ms": per_env("transform"),
+                        "compiled_ms": per_env("compiled"),
+                        "rnd_ms": per_env("rnd"),
+                        "naive/transform": ratio("transform"),
+                        "naive/step_kernel": ratio("step_cpu_kernel"),
+                        "naive/exact": ratio("exact"),
+                        "naive/compiled": ratio("compiled"),
                         "state_bytes_per_env": state_bytes,
                         "gram_bytes_per_env": 8 * width * width,
                     }
@@ -327,7 +332,7 @@ def bench_collector(quick: bool) -> list[dict]:
         "rnd (env transform)",
     ]
     best = dict.fromkeys(kinds, 0.0)
-    for _ in range(1 if quick else 3):  # alternate, keep the best of each
+    for _ in range(1 if quick else 5):  # alternate, keep the best of each
         for kind in kinds:
             collector = make(kind)
             it = iter(collector)
@@ -374,12 +379,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="a short smoke run")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--skip-collector", action="store_true")
+    parser.add_argument(
+        "--envs", nargs="+", default=list(ENV_DIMS), choices=list(ENV_DIMS)
+    )
+    parser.add_argument("--widths", nargs="+", type=int, default=list(WIDTHS))
+    parser.add_argument("--batches", nargs="+", type=int, default=None)
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     info = machine()
     print(info, flush=True)
-    steps = bench_step_costs(args.quick, args.device)
+    steps = bench_step_costs(
+        args.quick, args.device, tuple(args.envs), tuple(args.widths), args.batches
+    )
     write_csv(steps, out / f"step_cost_{args.device}.csv")
     sections = [
         "# Benchmarks",
