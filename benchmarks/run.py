@@ -3,8 +3,9 @@
     python -m benchmarks.run [--out results/benchmarks] [--quick] [--device cpu]
 
 Writes ``<out>/benchmarks.md`` (machine description and every table) and one CSV
-per table. All figures of a table are measured side by side in one process, and
-speed is reported as ratios against the naive paper estimator measured there.
+per table. All figures of a row are measured in one process, in alternating
+rounds (:func:`timeit_interleaved`), and speed is reported as ratios against the
+naive paper estimator measured alongside.
 
 Per env-step cost (ms), for B envs stepping together, full windows of 2 tau, on
 transitions of the paper's envs under random actions (rounded to two decimals):
