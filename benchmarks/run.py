@@ -298,12 +298,19 @@ def _make_halfcheetah():
 
 
 def bench_collector(quick: bool) -> list[dict]:
-    """frames/s of a Collector on 8 HalfCheetah envs (SerialEnv), random actions."""
+    """frames/s of a Collector on 8 HalfCheetah envs (SerialEnv), random actions.
+
+    The four collectors live side by side and take turns: each round runs
+    every one for ``SEGMENT`` batches, after a warm-up that fills the 2 tau =
+    400 windows. A setting's overhead is the median over rounds of its frames/s
+    against the no-reward collector's in the same round (this VM's slow phases
+    last seconds: only neighbouring segments see the same machine).
+    """
     from torchrl.collectors import Collector
     from torchrl.envs import SerialEnv, TransformedEnv
 
-    n_envs, fpb = 8, 800
-    total = fpb * (3 if quick else 12)
+    n_envs, fpb = 8, 800  # 100 steps per env and batch
+    rounds, segment, warmup = (2, 1, 1) if quick else (12, 2, 5)
     ds = 18
 
     def make(kind: str):
@@ -323,7 +330,7 @@ def bench_collector(quick: bool) -> list[dict]:
             )
         env.set_seed(0)
         return Collector(
-            env, None, frames_per_batch=fpb, total_frames=total, postproc=postproc
+            env, None, frames_per_batch=fpb, total_frames=-1, postproc=postproc
         )
 
     kinds = [
@@ -332,21 +339,32 @@ def bench_collector(quick: bool) -> list[dict]:
         "maxconddiv (collector postproc)",
         "rnd (env transform)",
     ]
-    best = dict.fromkeys(kinds, 0.0)
-    for _ in range(1 if quick else 5):  # alternate, keep the best of each
-        for kind in kinds:
-            collector = make(kind)
-            it = iter(collector)
-            next(it)  # warm-up batch (fills the 2 tau = 400 windows halfway)
+    collectors = {kind: make(kind) for kind in kinds}
+    iters = {kind: iter(c) for kind, c in collectors.items()}
+    for it in iters.values():
+        for _ in range(warmup):
+            next(it)
+    fps = {kind: [] for kind in kinds}
+    for _ in range(rounds):
+        for kind, it in iters.items():
             start, frames = time.perf_counter(), 0
-            for batch in it:
-                frames += batch.numel()
-            best[kind] = max(best[kind], frames / (time.perf_counter() - start))
-            collector.shutdown()
-    base = best["none"]
+            for _ in range(segment):
+                frames += next(it).numel()
+            fps[kind].append(frames / (time.perf_counter() - start))
+    for c in collectors.values():
+        c.shutdown()
+    base = np.array(fps["none"])
     rows = [
-        {"setting": k, "frames_per_s": v, "overhead_vs_none": 1 - v / base}
-        for k, v in best.items()
+        {
+            "setting": k,
+            "frames_per_s_best": max(v),
+            "frames_per_s_median": float(np.median(v)),
+            "overhead_vs_none": float(np.median(1 - np.array(v) / base)),
+            "overhead_min": float(np.min(1 - np.array(v) / base)),
+            "overhead_max": float(np.max(1 - np.array(v) / base)),
+            "rounds": rounds,
+        }
+        for k, v in fps.items()
     ]
     for row in rows:
         print(_fmt_row(row), flush=True)
