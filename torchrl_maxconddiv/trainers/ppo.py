@@ -97,6 +97,11 @@ class PPOConfig(RunConfig):
     critic_coef: float = 0.5
     #: Gradient norm clipping (Table 3 ``max_grad_norm``).
     max_grad_norm: float = 0.5
+    #: Standardise the advantages per minibatch (``ClipPPOLoss``'s
+    #: ``normalize_advantage``; SB3 and CleanRL do by default, TorchRL does not).
+    #: Off by default: the committed MuJoCo runs were made without it
+    #: (see docs/results.md for what it changes on HalfCheetah).
+    normalize_advantage: bool = False
     #: Hidden width (Table 3 ``hidden_dim``).
     hidden: int = 256
     #: Linear layers per network (Table 3 ``layer_num``), tanh between them.
@@ -222,6 +227,7 @@ def _train(config, run, checkpoint, stop_after_batches):
         entropy_coeff=config.entropy_coef,
         critic_coeff=config.critic_coef,
         loss_critic_type="l2",
+        normalize_advantage=config.normalize_advantage,
     )
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.lr)
 
