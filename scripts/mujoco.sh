@@ -12,24 +12,31 @@
 #   bash scripts/mujoco.sh            # or: FRAMES=16000 bash scripts/mujoco.sh
 #   FRAMES=250000 OUT=results/mujoco-250k bash scripts/mujoco.sh
 # STREAM=ppo or STREAM=random runs only that method, SEEDS="1 2" only those
-# seeds (sweeps side by side; never two on the same runs).
+# seeds, ENVS="halfcheetah ant" only those envs (sweeps side by side; never two
+# on the same runs); EXTRA="--set normalize_advantage=true" is passed to the
+# PPO runs' `train` (e.g. with OUT=results/mujoco-normadv-80k).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-results/mujoco}
 frames=${FRAMES:-32000}
 stream=${STREAM:-all}
 seeds=${SEEDS:-0 1 2}
+envs=${ENVS:-hopper halfcheetah ant}
+extra=${EXTRA:-}
 mkdir -p "$out"
 for seed in $seeds; do
-  for env in hopper halfcheetah ant; do
+  for env in $envs; do
     for method in maxconddiv random; do
       [[ "$stream" == all || "$stream" == ppo && "$method" == maxconddiv \
          || "$stream" == random && "$method" == random ]] || continue
       run="$out/$env-$method-seed$seed"
       [[ -f "$run/metrics.json" ]] && continue
       rm -rf "$run"
+      opts=""
+      [[ "$method" == maxconddiv ]] && opts=$extra
+      # shellcheck disable=SC2086
       python -m torchrl_maxconddiv.cli train --env "$env" --method "$method" \
-        --frames "$frames" --seed "$seed" --out "$run" --quiet
+        --frames "$frames" --seed "$seed" --out "$run" --quiet $opts
       # keep only the final policy (~0.3 MB; none for random), for `evaluate`
       if [[ -d "$run/checkpoints" ]]; then
         rm -f "$run"/checkpoints/frames_*.pt
@@ -41,7 +48,7 @@ done
 if [[ "$stream" == all ]]; then
   python scripts/summarize.py "$out" "FRAMES=$frames OUT=$out bash scripts/mujoco.sh" \
     --note "PPO (Table 3) vs uniform random actions, $frames frames per run (the paper: 1,000,000), 10,000-step evaluation."
-  for env in hopper halfcheetah ant; do
+  for env in $envs; do
     python scripts/compare_figures.py "$out" "$env" --seed 0
   done
 fi
