@@ -127,6 +127,23 @@ class TestEndToEnd:
         intrinsic = scalars["train/intrinsic_reward"][1]
         assert not np.allclose(extrinsic, intrinsic)  # the env's reward, logged
 
+    def test_ppo_normalize_advantage_reaches_the_loss(self, tmp_path, monkeypatch):
+        from torchrl_maxconddiv.trainers import ppo
+
+        seen = []
+        original = ppo.ClipPPOLoss
+
+        def recording(*args, **kwargs):
+            seen.append(kwargs["normalize_advantage"])
+            return original(*args, **kwargs)
+
+        monkeypatch.setattr(ppo, "ClipPPOLoss", recording)
+        train(tiny_ppo(frames=80, normalize_advantage=True), tmp_path / "on")
+        train(tiny_ppo(frames=80), tmp_path / "off")
+        assert seen == [True, False]
+        with pytest.raises(ConfigError, match="normalize_advantage"):
+            train(tiny_ppo(normalize_advantage="yes"), tmp_path / "bad")
+
     def test_random(self, tmp_path):
         config = tiny_random()
         metrics = train(config, tmp_path / "run")

@@ -142,6 +142,11 @@ def check_ppo_config(config: PPOConfig) -> None:
         check_positive(name, value)
         if value > 1:
             raise ConfigError(name, f"must be in (0, 1], got {value!r}.")
+    if not isinstance(config.normalize_advantage, bool):
+        raise ConfigError(
+            "normalize_advantage",
+            f"must be true or false, got {config.normalize_advantage!r}.",
+        )
     check_int("hidden", config.hidden, 1)
     check_int("num_layers", config.num_layers, 1)
 
