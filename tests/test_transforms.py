@@ -460,6 +460,38 @@ class TestMaxCondDivTransform:
         assert torch.equal(rewards["kernel"], rewards["general"])
         assert_matches_reference(data)
 
+    @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16, torch.float64])
+    def test_kernel_path_other_dtypes(self, dtype, monkeypatch):
+        # observations of any float dtype and bool one-hot actions: the direct
+        # path casts what its gather cannot read, and equals the general path
+        gen = torch.Generator().manual_seed(3)
+        steps = [
+            (
+                torch.randn(2, 3, generator=gen).to(dtype),
+                torch.eye(2, dtype=torch.bool)[torch.randint(2, (2,), generator=gen)],
+                torch.randn(2, 3, generator=gen).to(dtype),
+            )
+            for _ in range(8)
+        ]
+
+        def run():
+            transform = MaxCondDivTransform(tau=2, sigma=1.0)
+            rewards = []
+            for s, a, s2 in steps:
+                root = TensorDict(observation=s, action=a, batch_size=[2])
+                nxt = TensorDict(
+                    observation=s2,
+                    done=torch.zeros(2, 1, dtype=torch.bool),
+                    reward=torch.zeros(2, 1),
+                    batch_size=[2],
+                )
+                rewards.append(transform._step(root, nxt)["intrinsic_reward"])
+            return torch.stack(rewards)
+
+        direct = run()
+        monkeypatch.setattr(MaxCondDivTransform, "_kernel_step", lambda *a: None)
+        assert torch.equal(direct, run()) and (direct[2:] != 0).all()
+
     @pytest.mark.slow
     def test_compiled_step_matches_reference(self):
         env = TransformedEnv(

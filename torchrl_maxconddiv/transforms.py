@@ -27,13 +27,17 @@ __all__ = ["MaxCondDivPostProc", "MaxCondDivTransform", "RoundTransform"]
 _DIVERGENCES = {"conditional": ccsd, "joint": joint_csd}
 
 
+_NUMPY_FLOATS = (torch.float32, torch.float64)  # (numpy has no bfloat16)
+
+
 def _all_finite(t: Tensor) -> bool:
-    if t.device.type == "cpu" and not t.requires_grad:
+    if t.device.type == "cpu" and not t.requires_grad and t.dtype in _NUMPY_FLOATS:
         return bool(np.isfinite(t.numpy()).all())  # ~10x cheaper than torch here
     return bool(torch.isfinite(t).all())
 
 
-# action dtypes the CPU kernel's gather reads as they are (others are cast first)
+# dtypes the CPU kernel's gather reads as they are (others, e.g. bfloat16 or a
+# bool one-hot, are cast to float64 first)
 _GATHERED = (torch.float64, torch.float32, torch.int64, torch.int32, torch.uint8)
 
 
@@ -561,8 +565,10 @@ class MaxCondDivTransform(Transform):
         n = batch_shape.numel()
         if len(batch_shape) != 1:
             s_t, a_t, s_next = (t.reshape(n, -1) for t in (s_t, a_t, s_next))
-        if a_t.dtype not in _GATHERED:
-            a_t = a_t.to(torch.float64)
+        s_t, a_t, s_next = (
+            t if t.dtype in _GATHERED else t.to(torch.float64)
+            for t in (s_t, a_t, s_next)
+        )
         reward = stepper.step_transitions(
             s_t,
             a_t,
