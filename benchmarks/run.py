@@ -74,11 +74,6 @@ def machine() -> dict:
     }
 
 
-def timeit(fn, min_time: float, min_reps: int = 3, blocks: int = 5) -> float:
-    """Seconds per call of ``fn`` alone: :func:`timeit_interleaved` of one."""
-    return timeit_interleaved({"fn": fn}, min_time, min_reps, blocks)["fn"]
-
-
 def timeit_interleaved(
     fns: dict, min_time: float, min_reps: int = 3, blocks: int = 10
 ) -> dict:

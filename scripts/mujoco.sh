@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # MuJoCo (Hopper, HalfCheetah, Ant): PPO on MaxCondDiv's reward alone against
 # the random policy with the same budget, seeds 0-2. The paper trains 1,000,000
-# frames; this 2-core CPU machine runs PPO at ~440 frames/s alone (HalfCheetah)
-# and 165-240 frames/s with two sweeps side by side, so the budget here is
+# frames; this 2-core CPU machine ran PPO at 445-566 frames/s alone and
+# 165-242 frames/s with two sweeps side by side, so the budget here is
 # FRAMES (default 32,000: 8 PPO batches of 4 envs x 1,000 steps; the committed
 # results/mujoco-250k used FRAMES=250000, ~2 h of both cores).
 # Writes $OUT/<env>-<method>-seed<S>/ (OUT defaults to results/mujoco; full

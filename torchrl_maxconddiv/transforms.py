@@ -312,10 +312,17 @@ class MaxCondDivTransform(Transform):
             action if action.dim() == nb + 1 else action.reshape(*action.shape[:nb], -1)
         )
 
-    def _transitions(self, tensordict, next_tensordict) -> Tensor:
-        s_t = self._features(tensordict, "root")
-        a_t = self._action(tensordict).to(s_t.dtype)
-        s_next = self._features(next_tensordict, "next")
+    def _parts(self, tensordict, next_tensordict) -> tuple[Tensor, Tensor, Tensor]:
+        """``(s_t, a_t, s_{t+1})``, each ``[*batch, .]``, as the tensordicts hold."""
+        return (
+            self._features(tensordict, "root"),
+            self._action(tensordict),
+            self._features(next_tensordict, "next"),
+        )
+
+    def _transitions(self, s_t: Tensor, a_t: Tensor, s_next: Tensor) -> Tensor:
+        """``z = (s_t, a_t, s_{t+1})`` in the observations' dtype, checked finite."""
+        a_t = a_t.to(s_t.dtype)
         z = torch.cat([s_t, a_t, s_next], -1)
         if not _all_finite(z):
             self._raise_nonfinite(s_t, a_t, s_next)
@@ -525,12 +532,16 @@ class MaxCondDivTransform(Transform):
         self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
     ) -> TensorDictBase:
         batch_shape = next_tensordict.batch_size
-        if self.method == "incremental" and not self.compile:
-            reward = self._kernel_step(tensordict, next_tensordict, batch_shape)
+        parts = self._parts(tensordict, next_tensordict)
+        dim = sum(p.shape[-1] for p in parts)
+        held, stepper = self._state(dim, parts[0].device, batch_shape)
+        if self.method == "incremental":
+            reward = self._kernel_step(
+                stepper, *parts, tensordict, next_tensordict, batch_shape
+            )
             if reward is not None:
                 return self._write(next_tensordict, reward)
-        z, x_dim = self._transitions(tensordict, next_tensordict)
-        held, stepper = self._state(z.shape[-1], z.device, batch_shape)
+        z, x_dim = self._transitions(*parts)
         state, reward = self._advance(
             held,
             z,
@@ -544,30 +555,27 @@ class MaxCondDivTransform(Transform):
 
     def _kernel_step(
         self,
+        stepper: inc.KernelStepper | None,
+        s_t: Tensor,
+        a_t: Tensor,
+        s_next: Tensor,
         tensordict: TensorDictBase,
         next_tensordict: TensorDictBase,
         batch_shape: torch.Size,
     ) -> Tensor | None:
         """The step on the CPU kernel straight from the tensordicts' tensors (no
-        cat, cast or torch bookkeeping per step); ``None`` where it does not
-        apply (a state off CPU or not float64), for the general path."""
-        s_t = self._features(tensordict, "root")
-        if s_t.device.type != "cpu":
-            return None
-        a_t = self._action(tensordict)
-        s_next = self._features(next_tensordict, "next")
-        dim = s_t.shape[-1] + a_t.shape[-1] + s_next.shape[-1]
-        _, stepper = self._state(dim, s_t.device, batch_shape)
+        cat, cast or torch bookkeeping per step); ``None`` without a kernel (a
+        state off CPU, or ``compile``): the general path then."""
         if stepper is None:
             return None
         done = self._done(next_tensordict)
         mask = tensordict.get("_step", None)
         n = batch_shape.numel()
+        parts = (s_t, a_t, s_next)
         if len(batch_shape) != 1:
-            s_t, a_t, s_next = (t.reshape(n, -1) for t in (s_t, a_t, s_next))
+            parts = tuple(t.reshape(n, -1) for t in parts)
         s_t, a_t, s_next = (
-            t if t.dtype in _GATHERED else t.to(torch.float64)
-            for t in (s_t, a_t, s_next)
+            t if t.dtype in _GATHERED else t.to(torch.float64) for t in parts
         )
         reward = stepper.step_transitions(
             s_t,
@@ -635,7 +643,7 @@ class MaxCondDivTransform(Transform):
         next_td = tensordict.get("next", None)
         if next_td is None:
             raise KeyError(f"{type(self).__name__} needs a 'next' sub-tensordict.")
-        z, x_dim = self._transitions(tensordict, next_td)
+        z, x_dim = self._transitions(*self._parts(tensordict, next_td))
         n = tensordict.batch_size[:-1].numel()
         t_len = tensordict.batch_size[-1]
         done = self._done(next_td).reshape(n, t_len, -1).any(-1)
