@@ -635,6 +635,89 @@ def gather(z, s_t, a_t, s_next):
     return _put(z, s_t.shape[1] + a_t.shape[1], s_next) & finite
 
 
+# transition_step's outcomes
+STEPPED, NONFINITE_INPUT, BAD_SHAPES, NONFINITE_REWARD = 0, 1, 2, 3
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
+def transition_step(
+    window,
+    anchor,
+    sqnorm,
+    start,
+    length,
+    mant,
+    scale,
+    err,
+    z,
+    s_t,
+    a_t,
+    s_next,
+    step_mask,
+    ended,
+    active,
+    x_dim,
+    sigma,
+    sigma_y,
+    rtol,
+    reward,
+    refreshed,
+    n_chunks,
+):
+    """One env step from the transition's parts: gather, check, step, end.
+
+    ``s_t``, ``a_t``, ``s_next`` are ``[N, .]`` of any numeric dtypes;
+    ``step_mask`` and ``ended`` ``[N, k]`` bool (an env steps if any of its
+    ``step_mask`` entries is set; its window is emptied after the step if any
+    ``ended`` entry is set and it stepped; ``k = 0`` for ``ended`` ends none).
+    ``active`` is ``[N]`` bool scratch. ``n_chunks > 1`` splits the envs
+    across threads. Returns ``STEPPED``, ``NONFINITE_REWARD`` (stepped, but
+    a reward is NaN or infinite: never from finite inputs), or
+    ``NONFINITE_INPUT`` / ``BAD_SHAPES`` with the state untouched.
+    """
+    n_envs = z.shape[0]
+    if (
+        s_t.shape[0] != n_envs
+        or a_t.shape[0] != n_envs
+        or s_next.shape[0] != n_envs
+        or s_t.shape[1] + a_t.shape[1] + s_next.shape[1] != z.shape[1]
+        or step_mask.shape[0] != n_envs
+        or ended.shape[0] != n_envs
+    ):
+        return BAD_SHAPES
+    if not gather(z, s_t, a_t, s_next):
+        return NONFINITE_INPUT
+    for n in range(n_envs):
+        on = False
+        for k in range(step_mask.shape[1]):
+            on |= step_mask[n, k]
+        active[n] = on
+    # (parallel=True here, not a call of step_kernel_parallel: numba starts
+    # its threads when a parallel function is called from Python)
+    if n_chunks > 1:
+        for c in prange(n_chunks):
+            step_kernel(
+                window, anchor, sqnorm, start, length, mant, scale, err, z, active,
+                x_dim, sigma, sigma_y, rtol, reward, refreshed,
+                c * n_envs // n_chunks, (c + 1) * n_envs // n_chunks,
+            )  # fmt: skip
+    else:
+        step_kernel(
+            window, anchor, sqnorm, start, length, mant, scale, err, z, active,
+            x_dim, sigma, sigma_y, rtol, reward, refreshed, 0, n_envs,
+        )  # fmt: skip
+    for n in range(n_envs):
+        end = False
+        for k in range(ended.shape[1]):
+            end |= ended[n, k]
+        if end and active[n]:
+            length[n] = 0
+    finite = True
+    for n in range(n_envs):
+        finite &= math.isfinite(reward[n])
+    return STEPPED if finite else NONFINITE_REWARD
+
+
 def max_threads() -> int:
     """Threads numba may use (``NUMBA_NUM_THREADS``, the cores by default)."""
     return numba.config.NUMBA_NUM_THREADS

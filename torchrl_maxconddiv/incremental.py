@@ -436,11 +436,16 @@ class KernelStepper:
         n_envs = state.window.shape[0]
         self._everyone = np.ones(n_envs, dtype=bool)
         self._refreshed = np.empty(n_envs, dtype=np.int64)
-        self._z = np.empty(state.window.shape[:2])  # for step_transitions
-        self._length = self._arrays[SlidingState._fields.index("length")]
+        self._n_envs = n_envs
+        # scratch of step_transitions
+        self._z = np.empty(state.window.shape[:2])
+        self._active = np.empty(n_envs, dtype=bool)
+        self._everyone2d = np.ones((n_envs, 1), dtype=bool)
+        self._no_end = np.zeros((n_envs, 0), dtype=bool)
         from torchrl_maxconddiv import _cpu_kernel  # imports this module
 
         self._kernel = _cpu_kernel
+        self._max_threads = _cpu_kernel.max_threads()
 
     @property
     def refreshed(self) -> np.ndarray:
@@ -494,46 +499,70 @@ class KernelStepper:
 
         The per-env-step path of :class:`MaxCondDivTransform`: ``s_t``, ``a_t``,
         ``s_next`` are ``[N, .]`` CPU tensors of any numeric dtypes, gathered
-        into a float64 ``z`` and checked in one compiled pass; ``ended`` and
-        ``step_mask`` are ``[N]`` bool (``ended`` counts where the env
-        stepped). Returns the rewards ``[N]`` (float64), or ``None``, with the
-        state untouched, if a value is NaN or infinite.
+        into float64, checked, stepped and the ended windows emptied in one
+        compiled call. ``ended`` and ``step_mask`` are bool, ``[N]`` or
+        ``[N, ...]`` (an env counts as ended / stepping if any of its entries
+        is set; ``ended`` counts where the env stepped). Returns the rewards
+        ``[N]`` (float64), or ``None``, with the state untouched, if a value is
+        NaN or infinite (a non-finite reward from finite inputs, a bug, raises
+        a RuntimeError).
         """
         z = self._z
-        n_envs, dim = z.shape
-        shapes = [tuple(t.shape) for t in (s_t, a_t, s_next)]
-        if (
-            any(len(sh) != 2 or sh[0] != n_envs for sh in shapes)
-            or sum(sh[1] for sh in shapes) != dim
-        ):
+        n_envs = z.shape[0]
+        parts = [
+            t.detach().numpy() if t.requires_grad else t.numpy()
+            for t in (s_t, a_t, s_next)
+        ]
+        mask = self._everyone2d if step_mask is None else step_mask.numpy()
+        end = self._no_end if ended is None else ended.numpy()
+        if mask.ndim != 2 or mask.shape[0] != n_envs:
+            mask = mask.reshape(n_envs, -1)
+        if end.ndim != 2 or end.shape[0] != n_envs:
+            end = end.reshape(n_envs, -1)
+        if any(p.ndim != 2 for p in parts):
+            outcome = self._kernel.BAD_SHAPES
+        else:
+            reward = np.empty(n_envs)
+            outcome = self._kernel.transition_step(
+                *self._arrays,
+                z,
+                *parts,
+                mask,
+                end,
+                self._active,
+                s_t.shape[1] + a_t.shape[1],
+                float(sigma),
+                float(sigma_y),
+                float(rtol),
+                reward,
+                self._refreshed,
+                self._threads(),
+            )
+        if outcome == self._kernel.BAD_SHAPES:
             raise ValueError(
                 f"step_transitions: s_t, a_t, s_next must be [{n_envs}, .] with "
-                f"{dim} columns together (the state's d), got shapes {shapes}."
+                f"{z.shape[1]} columns together (the state's d), and ended and "
+                f"step_mask [{n_envs}, ...]; got shapes "
+                f"{[tuple(t.shape) for t in (s_t, a_t, s_next)]}, "
+                f"{end.shape}, {mask.shape}."
             )
-        if not self._kernel.gather(
-            z, s_t.detach().numpy(), a_t.detach().numpy(), s_next.detach().numpy()
-        ):
-            return None
-        active = self._everyone if step_mask is None else step_mask.numpy()
-        reward = np.empty(n_envs)
-        x_dim = s_t.shape[1] + a_t.shape[1]
-        self._run(
-            (*self._arrays, z, active, x_dim, float(sigma), float(sigma_y))
-            + (float(rtol), reward, self._refreshed)
-        )
-        if ended is not None:
-            ended = ended.numpy()
-            if step_mask is not None:
-                ended = ended & active
-            self._length[ended] = 0
-        return reward
+        if outcome == self._kernel.NONFINITE_REWARD:
+            raise RuntimeError(
+                "KernelStepper computed a non-finite reward from finite inputs; "
+                "please report this with the window that produced it."
+            )
+        return reward if outcome == self._kernel.STEPPED else None
+
+    def _threads(self) -> int:
+        """Threads for this step: torch's intra-op setting, at most one per env."""
+        threads = min(torch.get_num_threads(), self._n_envs, self._max_threads)
+        if threads > 1:
+            self._kernel.set_threads(threads)
+        return threads
 
     def _run(self, args: tuple) -> None:
-        kernel = self._kernel
-        n_envs = self._everyone.shape[0]
-        threads = min(torch.get_num_threads(), n_envs, kernel.max_threads())
+        threads = self._threads()
         if threads > 1:
-            kernel.set_threads(threads)
-            kernel.step_kernel_parallel(*args, threads)
+            self._kernel.step_kernel_parallel(*args, threads)
         else:
-            kernel.step_kernel(*args, 0, n_envs)
+            self._kernel.step_kernel(*args, 0, self._n_envs)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
+import operator
 from collections.abc import Sequence
 from numbers import Real
 from typing import Literal
@@ -27,7 +28,8 @@ __all__ = ["MaxCondDivPostProc", "MaxCondDivTransform", "RoundTransform"]
 _DIVERGENCES = {"conditional": ccsd, "joint": joint_csd}
 
 
-_NUMPY_FLOATS = (torch.float32, torch.float64)  # (numpy has no bfloat16)
+# (numpy has no bfloat16)
+_NUMPY_FLOATS = {torch.float32: np.float32, torch.float64: np.float64}
 
 
 def _all_finite(t: Tensor) -> bool:
@@ -281,7 +283,7 @@ class MaxCondDivTransform(Transform):
     def _features(self, tensordict: TensorDictBase, where: str) -> Tensor:
         nb = tensordict.batch_dims
         parts = []
-        for key in self.observation_keys:
+        for key in self.in_keys:
             value = tensordict.get(key, None)
             if value is None:
                 raise KeyError(
@@ -366,6 +368,13 @@ class MaxCondDivTransform(Transform):
         buffers (after a ``clone()``, which shares them, a load or a reshape)
         gives it its own copies, so that no other transform sees them change.
         """
+        cached = self.__dict__.get("_flat_state")
+        if (
+            cached is not None
+            and cached[3] == (batch_shape, dim)
+            and self._owns_buffers(cached)
+        ):
+            return cached[2]
         width = 2 * self.tau
         shape = torch.Size((*batch_shape, dim, width))
         if self._window.shape != shape:
@@ -382,7 +391,10 @@ class MaxCondDivTransform(Transform):
             for name, value in zip(self._STATE, fresh, strict=True):
                 setattr(self, name, value.reshape((*batch_shape, *value.shape[1:])))
         elif self._owns_buffers():
-            return self.__dict__["_flat_state"][2]
+            # same shape, a different batch_shape spelling of it (or first use)
+            cached = self.__dict__["_flat_state"]
+            self.__dict__["_flat_state"] = (*cached[:3], (batch_shape, dim))
+            return cached[2]
         for name in self._STATE:
             setattr(self, name, self._buffers[name].clone())
         buffers = tuple(self._buffers[name] for name in self._STATE)
@@ -393,19 +405,22 @@ class MaxCondDivTransform(Transform):
         stepper = None
         if inc._kernel_applies(flat) and not self.compile:
             stepper = inc.KernelStepper(flat)
-        self.__dict__["_flat_state"] = (id(self), buffers, (flat, stepper))
+        self.__dict__["_flat_state"] = (
+            id(self),
+            buffers,
+            (flat, stepper),
+            (batch_shape, dim),
+        )
         return flat, stepper
 
-    def _owns_buffers(self) -> bool:
+    def _owns_buffers(self, cached: tuple | None = None) -> bool:
         """Whether the cached views are of this instance's current buffers."""
-        cached = self.__dict__.get("_flat_state")
+        if cached is None:
+            cached = self.__dict__.get("_flat_state")
         return (
             cached is not None
             and cached[0] == id(self)  # copies and pickles drop or fail this
-            and all(
-                a is self._buffers[name]
-                for a, name in zip(cached[1], self._STATE, strict=True)
-            )
+            and all(map(operator.is_, cached[1], map(self._buffers.get, self._STATE)))
         )
 
     @staticmethod
@@ -504,14 +519,28 @@ class MaxCondDivTransform(Transform):
             )
         return done
 
-    def _write(self, next_tensordict: TensorDictBase, reward: Tensor) -> TensorDictBase:
+    def _write(
+        self, next_tensordict: TensorDictBase, reward: Tensor | np.ndarray
+    ) -> TensorDictBase:
+        """Writes ``reward`` (``[*batch]``, or the kernel's flat float64 array)
+        under ``out_key``, shaped and typed as the env's reward."""
         extrinsic = next_tensordict.get(self.reward_key, None)
-        if extrinsic is not None and extrinsic.numel() == reward.numel():
+        is_array = isinstance(reward, np.ndarray)  # (numpy: cheaper on a few values)
+        size = reward.size if is_array else reward.numel()
+        if extrinsic is not None and extrinsic.numel() == size:
             shape = extrinsic.shape
             dtype = extrinsic.dtype if extrinsic.is_floating_point() else torch.float32
         else:
-            shape, dtype = (*reward.shape, 1), torch.float32
-        intrinsic = reward.reshape(shape).to(dtype)
+            shape = (*next_tensordict.batch_size, 1)
+            dtype = torch.float32
+        if is_array:
+            if dtype in _NUMPY_FLOATS:
+                reward = reward.reshape(shape).astype(_NUMPY_FLOATS[dtype], copy=False)
+                intrinsic = torch.from_numpy(reward)
+            else:
+                intrinsic = torch.from_numpy(reward).reshape(shape).to(dtype)
+        else:
+            intrinsic = reward.reshape(shape).to(dtype)
         next_tensordict.set(self.out_key, intrinsic)
         if self.mixes_reward:
             if extrinsic is None:
@@ -562,35 +591,32 @@ class MaxCondDivTransform(Transform):
         tensordict: TensorDictBase,
         next_tensordict: TensorDictBase,
         batch_shape: torch.Size,
-    ) -> Tensor | None:
+    ) -> np.ndarray | None:
         """The step on the CPU kernel straight from the tensordicts' tensors (no
-        cat, cast or torch bookkeeping per step); ``None`` without a kernel (a
-        state off CPU, or ``compile``): the general path then."""
+        cat, cast or torch bookkeeping per step): the rewards, flat float64;
+        ``None`` without a kernel (a state off CPU, or ``compile``): the
+        general path then."""
         if stepper is None:
             return None
         done = self._done(next_tensordict)
         mask = tensordict.get("_step", None)
-        n = batch_shape.numel()
-        parts = (s_t, a_t, s_next)
         if len(batch_shape) != 1:
-            parts = tuple(t.reshape(n, -1) for t in parts)
-        s_t, a_t, s_next = (
-            t if t.dtype in _GATHERED else t.to(torch.float64) for t in parts
-        )
+            n = batch_shape.numel()
+            s_t, a_t, s_next = (t.reshape(n, -1) for t in (s_t, a_t, s_next))
+        gathered = _GATHERED
+        if not (s_t.dtype in gathered and a_t.dtype in gathered) or (
+            s_next.dtype not in gathered
+        ):
+            s_t, a_t, s_next = (
+                t if t.dtype in gathered else t.to(torch.float64)
+                for t in (s_t, a_t, s_next)
+            )
         reward = stepper.step_transitions(
-            s_t,
-            a_t,
-            s_next,
-            self.sigma,
-            self.sigma_y,
-            ended=done.reshape(n, -1).any(-1),
-            step_mask=None if mask is None else mask.reshape(n, -1).any(-1),
+            s_t, a_t, s_next, self.sigma, self.sigma_y, ended=done, step_mask=mask
         )
         if reward is None:
             self._raise_nonfinite(s_t, a_t, s_next)
-        if not np.isfinite(reward).all():  # finite inputs never get here
-            self._raise_nonfinite_reward()
-        return torch.from_numpy(reward).reshape(batch_shape)
+        return reward
 
     def _reset(
         self, tensordict: TensorDictBase | None, tensordict_reset: TensorDictBase
