@@ -101,13 +101,58 @@ def _vexp(x, out, bits, lo, hi):
         out[i] = out[i] * scale[i] if x[i] > EXP_MIN else 0.0
 
 
+@njit(cache=True, error_model="numpy", fastmath=_FAST, inline="always")
+def _sq4(window, queries, k, row, lo, hi, out):
+    """Adds coordinates ``k..k+3``' squared differences to ``out[row + 2 r]``."""
+    a0, a1, a2, a3 = (
+        queries[0, k],
+        queries[0, k + 1],
+        queries[0, k + 2],
+        queries[0, k + 3],
+    )
+    b0, b1, b2, b3 = (
+        queries[1, k],
+        queries[1, k + 1],
+        queries[1, k + 2],
+        queries[1, k + 3],
+    )
+    c0, c1, c2, c3 = (
+        queries[2, k],
+        queries[2, k + 1],
+        queries[2, k + 2],
+        queries[2, k + 3],
+    )
+    for j in range(lo, hi):
+        w0, w1 = window[k, j], window[k + 1, j]
+        w2, w3 = window[k + 2, j], window[k + 3, j]
+        t0, t1, t2, t3 = w0 - a0, w1 - a1, w2 - a2, w3 - a3
+        out[row, j] += (t0 * t0 + t1 * t1) + (t2 * t2 + t3 * t3)
+        t0, t1, t2, t3 = w0 - b0, w1 - b1, w2 - b2, w3 - b3
+        out[row + uintp(2), j] += (t0 * t0 + t1 * t1) + (t2 * t2 + t3 * t3)
+        t0, t1, t2, t3 = w0 - c0, w1 - c1, w2 - c2, w3 - c3
+        out[row + uintp(4), j] += (t0 * t0 + t1 * t1) + (t2 * t2 + t3 * t3)
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FAST, inline="always")
+def _sq1(window, queries, k, row, lo, hi, out):
+    """Adds coordinate ``k``'s squared differences to ``out[row + 2 r]``."""
+    q0, q1, q2 = queries[0, k], queries[1, k], queries[2, k]
+    for j in range(lo, hi):
+        w = window[k, j]
+        t0, t1, t2 = w - q0, w - q1, w - q2
+        out[row, j] += t0 * t0
+        out[row + uintp(2), j] += t1 * t1
+        out[row + uintp(4), j] += t2 * t2
+
+
 @njit(cache=True, error_model="numpy", fastmath=_FAST)
 def _sqdist3(window, queries, lo, hi, x_dim, out):
     """Squared x and y distances of 3 queries to the window slots ``lo..hi-1``.
 
     ``window`` is ``[d, W]``, ``queries`` ``[3, d]``; ``out[2 r]`` and
     ``out[2 r + 1]`` get query ``r``'s x and y parts. One sweep over the slots
-    per coordinate, for all three queries.
+    per four coordinates, for all three queries (their partial sums stay in
+    registers: 1.5x faster than a sweep per coordinate, measured at d = 40).
     """
     # Unsigned indices: numba then drops its negative-index wraparound, which
     # would keep LLVM from vectorising these loops (4x slower, measured).
@@ -115,15 +160,16 @@ def _sqdist3(window, queries, lo, hi, x_dim, out):
     for r in range(6):
         for j in range(ulo, uhi):
             out[r, j] = 0.0
-    for k in range(uintp(window.shape[0])):
-        part = uintp(0) if k < x_dim else uintp(1)
-        q0, q1, q2 = queries[0, k], queries[1, k], queries[2, k]
-        for j in range(ulo, uhi):
-            w = window[k, j]
-            t0, t1, t2 = w - q0, w - q1, w - q2
-            out[part, j] += t0 * t0
-            out[uintp(2) + part, j] += t1 * t1
-            out[uintp(4) + part, j] += t2 * t2
+    for part in range(2):
+        k = 0 if part == 0 else x_dim
+        k_end = x_dim if part == 0 else window.shape[0]
+        row = uintp(part)
+        while k + 4 <= k_end:
+            _sq4(window, queries, k, row, ulo, uhi, out)
+            k += 4
+        while k < k_end:
+            _sq1(window, queries, k, row, ulo, uhi, out)
+            k += 1
 
 
 @njit(cache=True, error_model="numpy")
