@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
@@ -247,12 +248,16 @@ class TestCpuKernel:
         state = inc.init_state(3, 12, z.shape[-1])
         stepper = inc.KernelStepper(state)
         got = torch.zeros(3, 160, dtype=torch.float64)
+        refreshed = []
         for t in range(160):
             s_t, a_t, s_next = z[:, t, :3].float(), z[:, t, 3:5], z[:, t, 5:]
             reward = stepper.step_transitions(
                 s_t, a_t, s_next, 1.0, 0.7, ended=done[:, t], step_mask=mask[:, t]
             )
             got[:, t] = torch.from_numpy(reward)
+            refreshed += stepper.refreshed.tolist()
+        # rows were recomputed, one at a time (the one-query sweep) and more
+        assert 1 in refreshed and max(refreshed) > 3
         # the reference: each env's own sequence of the steps it took
         for b in range(3):
             steps = mask[b].nonzero().squeeze(-1)
@@ -278,6 +283,65 @@ class TestCpuKernel:
             )
             assert all(torch.equal(a, b) for a, b in zip(kept, state, strict=True))
 
+    def test_step_transitions_reads_trailing_dims_of_done_and_mask(self):
+        # the transform hands done [N, 1] and "_step" [N, 1] as they come
+        z, done = random_rollout(3, 40, 2, 1, seed=21, p_done=0.1)
+        mask = torch.rand(3, 40, generator=torch.Generator().manual_seed(22)) < 0.7
+        flat = inc.KernelStepper(inc.init_state(3, 6, z.shape[-1]))
+        column = inc.KernelStepper(inc.init_state(3, 6, z.shape[-1]))
+        for t in range(40):
+            parts = (z[:, t, :2], z[:, t, 2:3], z[:, t, 3:])
+            want = flat.step_transitions(
+                *parts, 1.0, 1.0, ended=done[:, t], step_mask=mask[:, t]
+            )
+            got = column.step_transitions(
+                *parts,
+                1.0,
+                1.0,
+                ended=done[:, t, None],
+                step_mask=mask[:, t, None],
+            )
+            assert np.array_equal(got, want)
+            assert all(
+                torch.equal(a, b) for a, b in zip(flat.state, column.state, strict=True)
+            )
+            ended_here = done[:, t] & mask[:, t]
+            assert (flat.state.length[ended_here] == 0).all()
+        assert done.any() and (~mask).any()
+
+    @settings(max_examples=30, deadline=None)
+    @given(
+        dim=st.integers(1, 45),
+        width=st.integers(1, 70),
+        seed=st.integers(0, 2**16),
+        data=st.data(),
+    )
+    def test_distance_sweeps_equal_the_plain_formula(self, dim, width, seed, data):
+        from torchrl_maxconddiv._cpu_kernel import _sqdist1, _sqdist3
+
+        x_dim = data.draw(st.integers(0, dim))
+        lo = data.draw(st.integers(0, width - 1))
+        hi = data.draw(st.integers(lo + 1, width))
+        rng = np.random.default_rng(seed)
+        window = rng.normal(size=(dim, width)) * rng.uniform(0.1, 30.0)
+        queries = rng.normal(size=(3, dim)) * rng.uniform(0.1, 30.0)
+        out3 = np.full((6, width), np.nan)
+        out1 = np.full((6, width), np.nan)
+        _sqdist3(window, queries, lo, hi, x_dim, out3)
+        _sqdist1(window, queries[1], lo, hi, x_dim, out1)
+        for r in range(3):
+            diff = window[:, lo:hi] - queries[r][:, None]
+            for part, rows in ((0, slice(0, x_dim)), (1, slice(x_dim, dim))):
+                expected = (diff[rows] ** 2).sum(0)
+                np.testing.assert_allclose(
+                    out3[2 * r + part, lo:hi], expected, rtol=1e-13, atol=1e-300
+                )
+                if r == 1:
+                    np.testing.assert_allclose(
+                        out1[part, lo:hi], expected, rtol=1e-13, atol=1e-300
+                    )
+        assert np.isnan(out3[:, :lo]).all() and np.isnan(out3[:, hi:]).all()
+
     def test_step_transitions_checks_shapes(self):
         stepper = inc.KernelStepper(inc.init_state(2, 4, 5))
         s, a = torch.randn(2, 2), torch.randn(2, 1)
@@ -288,7 +352,7 @@ class TestCpuKernel:
 
     @settings(max_examples=40, deadline=None)
     @given(
-        values=st.lists(st.floats(-699.99, 0.0), min_size=1, max_size=70),
+        values=st.lists(st.floats(-659.99, 0.0), min_size=1, max_size=70),
         seed=st.integers(0, 2**16),
     )
     def test_vexp_within_two_ulp(self, values, seed):
@@ -296,23 +360,26 @@ class TestCpuKernel:
 
         import numpy as np
 
-        from torchrl_maxconddiv._cpu_kernel import _vexp
+        from torchrl_maxconddiv._cpu_kernel import PLAIN_EXP_MIN, _vexp
 
+        assert PLAIN_EXP_MIN == -660.0
         rng = np.random.default_rng(seed)
-        x = np.concatenate([values, -rng.random(200) * 699.9])
+        x = np.concatenate([values, -rng.random(200) * 659.9])
         out = np.empty_like(x)
         _vexp(x, out, np.empty(len(x), dtype=np.int64), 0, len(x))
         reference = np.array([math.exp(v) for v in x.tolist()])
         assert np.all(np.abs(out - reference) <= 2 * np.spacing(reference))
 
-    def test_vexp_is_zero_at_and_below_exp_min(self):
+    def test_vexp_is_zero_at_and_below_plain_exp_min(self):
         import numpy as np
 
-        from torchrl_maxconddiv._cpu_kernel import EXP_MIN, _vexp
+        from torchrl_maxconddiv._cpu_kernel import EXP_MIN, PLAIN_EXP_MIN, _vexp
 
-        x = np.array([EXP_MIN, EXP_MIN - 1e-9, -1e4, -np.inf])
-        out = np.full(4, 7.0)
-        _vexp(x, out, np.empty(4, dtype=np.int64), 0, 4)
+        x = np.array(
+            [PLAIN_EXP_MIN, PLAIN_EXP_MIN - 1e-9, -680.0, EXP_MIN, -1e4, -np.inf]
+        )
+        out = np.full(len(x), 7.0)
+        _vexp(x, out, np.empty(len(x), dtype=np.int64), 0, len(x))
         assert np.all(out == 0.0)
 
     def test_bad_backend(self):

@@ -39,6 +39,12 @@ from torchrl_maxconddiv.incremental import _floor
 # sums cannot underflow, and terms below exp(EXP_MIN) are negligible against it.
 LINEAR_MIN = -600.0
 _LINEAR_TINY = math.exp(LINEAR_MIN)
+# Kernel values for plain sums are 0 below exp(PLAIN_EXP_MIN): against a sum
+# >= exp(LINEAR_MIN), 2 tau such terms weigh < 2 tau e^-60 (far below one
+# rounding), and their error-bound terms eps_t * e would be subnormal numbers,
+# slow on x86 (5 % of a step on HalfCheetah data, measured). Sums on a log
+# scale use the logs, not these values.
+PLAIN_EXP_MIN = LINEAR_MIN - 60.0
 _EPS = float(np.finfo(np.float64).eps)
 _TINY = float(np.finfo(np.float64).tiny)
 FLOOR = _floor(torch.float64)  # an empty sum's log scale, as the torch step
@@ -82,7 +88,8 @@ _LN2_LO = 1.9082149292705877e-10
 
 @njit(cache=True, error_model="numpy", fastmath={"contract"})
 def _vexp(x, out, bits, lo, hi):
-    """``out[lo:hi] = exp(x[lo:hi])``, 0 at or below EXP_MIN; vectorised (1.5 ulp).
+    """``out[lo:hi] = exp(x[lo:hi])``, 0 at or below PLAIN_EXP_MIN; vectorised
+    (1.5 ulp).
 
     Cody-Waite reduction ``x = k ln 2 + r`` and a polynomial in ``r``;
     ``2^k`` is built in the exponent bits of ``bits`` (int64 scratch).
@@ -98,7 +105,7 @@ def _vexp(x, out, bits, lo, hi):
         bits[i] = (np.int64(k) + 1023) << 52
         out[i] = p
     for i in range(uintp(lo), uintp(hi)):
-        out[i] = out[i] * scale[i] if x[i] > EXP_MIN else 0.0
+        out[i] = out[i] * scale[i] if x[i] > PLAIN_EXP_MIN else 0.0
 
 
 @njit(cache=True, error_model="numpy", fastmath=_FAST, inline="always")
@@ -146,6 +153,32 @@ def _sq1(window, queries, k, row, lo, hi, out):
 
 
 @njit(cache=True, error_model="numpy", fastmath=_FAST)
+def _sqdist1(window, query, lo, hi, x_dim, out):
+    """:func:`_sqdist3` of one query (``[d]``): ``out[0]``, ``out[1]``."""
+    ulo, uhi = uintp(lo), uintp(hi)
+    for r in range(2):
+        for j in range(ulo, uhi):
+            out[r, j] = 0.0
+    for part in range(2):
+        k = 0 if part == 0 else x_dim
+        k_end = x_dim if part == 0 else window.shape[0]
+        row = uintp(part)
+        while k + 4 <= k_end:
+            q0, q1, q2, q3 = query[k], query[k + 1], query[k + 2], query[k + 3]
+            for j in range(ulo, uhi):
+                t0, t1 = window[k, j] - q0, window[k + 1, j] - q1
+                t2, t3 = window[k + 2, j] - q2, window[k + 3, j] - q3
+                out[row, j] += (t0 * t0 + t1 * t1) + (t2 * t2 + t3 * t3)
+            k += 4
+        while k < k_end:
+            q0 = query[k]
+            for j in range(ulo, uhi):
+                t0 = window[k, j] - q0
+                out[row, j] += t0 * t0
+            k += 1
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FAST)
 def _sqdist3(window, queries, lo, hi, x_dim, out):
     """Squared x and y distances of 3 queries to the window slots ``lo..hi-1``.
 
@@ -174,9 +207,10 @@ def _sqdist3(window, queries, lo, hi, x_dim, out):
 
 @njit(cache=True, error_model="numpy")
 def _kernel_rows(
-    window, queries, s1, n, x_dim, cx, cy, sq, log_k, log_kl, e_k, e_kl, bits
+    window, queries, s1, n, x_dim, cx, cy, sq, log_k, log_kl, e_k, e_kl, bits, nq=3
 ):
-    """log K, log KL and their exps, ``[3, W]``, of 3 queries over ages ``< n``.
+    """log K, log KL and their exps, ``[3, W]``, of the first ``nq`` (1 to 3)
+    of 3 queries over ages ``< n`` (one query has a sweep of its own).
 
     Ages ``0..n-1`` are the slots ``s1, s1 + 1, ...`` (mod W): one or two ranges.
     """
@@ -184,8 +218,11 @@ def _kernel_rows(
     for lo, hi in ((s1, min(s1 + n, width)), (0, max(s1 + n - width, 0))):
         if hi <= lo:
             continue
-        _sqdist3(window, queries, lo, hi, x_dim, sq)
-        for r in range(uintp(3)):
+        if nq == 1:
+            _sqdist1(window, queries[0], lo, hi, x_dim, sq)
+        else:
+            _sqdist3(window, queries, lo, hi, x_dim, sq)
+        for r in range(uintp(nq)):
             for j in range(uintp(lo), uintp(hi)):
                 log_k[r, j] = -cx * sq[2 * r, j]
                 log_kl[r, j] = log_k[r, j] - cy * sq[2 * r + 1, j]
@@ -245,7 +282,7 @@ def _exact_sums(
 def _update(mant, scale, err, c, j, on_sub, l_sub, e_sub, on_add, l_add, e_add, eps_t):
     """Sum ``c`` of row ``j``: minus ``exp(l_sub)``, then plus ``exp(l_add)``.
 
-    ``e_*`` is ``exp(l_*)`` (0 below EXP_MIN), used as is by plain sums.
+    ``e_*`` is ``exp(l_*)`` (0 below PLAIN_EXP_MIN), used as is by plain sums.
     """
     sc = scale[c, j]
     m = mant[c, j]
@@ -551,6 +588,7 @@ def step_kernel(
             for first in range(0, group, 3):
                 for r in range(3):
                     queries[r, :] = win[:, stale_group[min(first + r, group - 1)]]
+                nq = min(3, group - first)
                 _kernel_rows(
                     win,
                     queries,
@@ -565,8 +603,9 @@ def step_kernel(
                     e_k,
                     e_kl,
                     bits,
+                    nq,
                 )
-                for r in range(min(3, group - first)):
+                for r in range(nq):
                     j = stale_group[first + r]
                     if halves == 3:  # the row's own slot: K(j, j) = 1
                         log_k[r, j], log_kl[r, j] = 0.0, 0.0
