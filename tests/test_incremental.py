@@ -342,6 +342,47 @@ class TestCpuKernel:
                     )
         assert np.isnan(out3[:, :lo]).all() and np.isnan(out3[:, hi:]).all()
 
+    @pytest.mark.parametrize("threads", [1, 2])
+    def test_step_trajectory_equals_stepping_and_the_exact_rewards(self, threads):
+        # MaxCondDivPostProc's path: T steps of every env in one call
+        z, done = random_rollout(3, 90, 3, 2, seed=23, p_done=0.04, p_jump=0.05)
+        width = 10
+        one_call = inc.KernelStepper(inc.init_state(3, width, z.shape[-1]))
+        stepped = inc.KernelStepper(inc.init_state(3, width, z.shape[-1]))
+        previous = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            got = np.concatenate(  # two batches: the state carries over
+                [
+                    one_call.step_trajectory(z[:, a:b], 5, 1.0, 0.8, done[:, a:b])
+                    for a, b in ((0, 37), (37, 90))
+                ],
+                1,
+            )
+        finally:
+            torch.set_num_threads(previous)
+        want = np.stack(
+            [
+                stepped.step_transitions(
+                    z[:, t, :3], z[:, t, 3:5], z[:, t, 5:], 1.0, 0.8, ended=done[:, t]
+                )
+                for t in range(90)
+            ],
+            1,
+        )
+        assert np.array_equal(got, want)
+        assert all(
+            torch.equal(a, b)
+            for a, b in zip(one_call.state, stepped.state, strict=True)
+        )
+        expected = exact_rewards(z, done, 5, width, 1.0, 0.8)
+        torch.testing.assert_close(
+            torch.from_numpy(got), expected, rtol=1e-6, atol=1e-9
+        )
+        assert done.any()
+        with pytest.raises(ValueError, match="done must be"):
+            one_call.step_trajectory(z[:, :4], 5, 1.0, 0.8, done[:, :3])
+
     def test_step_transitions_checks_shapes(self):
         stepper = inc.KernelStepper(inc.init_state(2, 4, 5))
         s, a = torch.randn(2, 2), torch.randn(2, 1)

@@ -803,6 +803,59 @@ def transition_step(
     return STEPPED if finite else NONFINITE_REWARD
 
 
+@njit(cache=True, error_model="numpy", parallel=True)
+def trajectory_step(
+    window,
+    anchor,
+    sqnorm,
+    start,
+    length,
+    mant,
+    scale,
+    err,
+    z,
+    done,
+    x_dim,
+    sigma,
+    sigma_y,
+    rtol,
+    reward,
+    refreshed,
+    n_chunks,
+):
+    """``T`` steps of every env: ``z`` ``[T, N, d]`` float64, ``done`` ``[T, N]``
+    bool (an env's window is emptied after a step where it is set).
+
+    ``reward`` ``[T, N]`` gets the rewards, ``refreshed`` ``[N]`` the rows
+    recomputed in all. The envs are split into ``n_chunks`` parallel chunks,
+    each stepping its envs through all ``T`` steps (their state stays in that
+    core's cache). Returns whether every reward is finite.
+    """
+    steps, n_envs = z.shape[0], z.shape[1]
+    active = np.ones(n_envs, dtype=np.bool_)
+    step_refreshed = np.empty(n_envs, dtype=np.int64)  # chunks: disjoint slices
+    for c in prange(n_chunks):
+        lo = c * n_envs // n_chunks
+        hi = (c + 1) * n_envs // n_chunks
+        for n in range(lo, hi):
+            refreshed[n] = 0
+        for t in range(steps):
+            step_kernel(
+                window, anchor, sqnorm, start, length, mant, scale, err, z[t],
+                active, x_dim, sigma, sigma_y, rtol, reward[t], step_refreshed,
+                lo, hi,
+            )  # fmt: skip
+            for n in range(lo, hi):
+                refreshed[n] += step_refreshed[n]
+                if done[t, n]:
+                    length[n] = 0
+    finite = True
+    for t in range(steps):
+        for n in range(n_envs):
+            finite &= math.isfinite(reward[t, n])
+    return finite
+
+
 def max_threads() -> int:
     """Threads numba may use (``NUMBA_NUM_THREADS``, the cores by default)."""
     return numba.config.NUMBA_NUM_THREADS

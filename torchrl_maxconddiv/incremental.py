@@ -403,6 +403,13 @@ def _kernel_step(state, z, x_dim, sigma, sigma_y, step_mask, rtol, inplace):
     return state, KernelStepper(state)(z, x_dim, sigma, sigma_y, step_mask, rtol)
 
 
+def _nonfinite_reward() -> RuntimeError:
+    return RuntimeError(
+        "KernelStepper computed a non-finite reward from finite inputs; "
+        "please report this with the window that produced it."
+    )
+
+
 class KernelStepper:
     """:func:`step` with the CPU kernel, bound to one state's tensors, in place.
 
@@ -547,11 +554,56 @@ class KernelStepper:
                 f"{end.shape}, {mask.shape}."
             )
         if outcome == self._kernel.NONFINITE_REWARD:
-            raise RuntimeError(
-                "KernelStepper computed a non-finite reward from finite inputs; "
-                "please report this with the window that produced it."
-            )
+            raise _nonfinite_reward()
         return reward if outcome == self._kernel.STEPPED else None
+
+    def step_trajectory(
+        self,
+        z: Tensor,
+        x_dim: int,
+        sigma: float,
+        sigma_y: float,
+        done: Tensor,
+        rtol: float = 1e-9,
+    ) -> np.ndarray:
+        """``T`` steps of every env in one compiled call: ``z`` ``[N, T, d]``
+        (finite), ``done`` ``[N, T]`` bool (the window of an env is emptied
+        after its done steps). Returns the rewards ``[N, T]`` (float64); the
+        same as ``T`` calls of ``self(z[:, t], ...)`` and ends.
+
+        The path of :class:`MaxCondDivPostProc`: each env's state stays in one
+        core's cache over the ``T`` steps.
+        """
+        n_envs, dim = self._z.shape
+        if z.dim() != 3 or z.shape[0] != n_envs or z.shape[2] != dim:
+            raise ValueError(
+                f"step_trajectory: z must be [{n_envs}, T, {dim}], got "
+                f"{tuple(z.shape)}."
+            )
+        if tuple(done.shape) != tuple(z.shape[:2]):
+            raise ValueError(
+                f"step_trajectory: done must be {tuple(z.shape[:2])}, got "
+                f"{tuple(done.shape)}."
+            )
+        zt = z.detach().to(device="cpu", dtype=torch.float64).transpose(0, 1)
+        zt = zt.contiguous().numpy()
+        done_t = done.to(device="cpu", dtype=torch.bool).T.contiguous().numpy()
+        reward = np.empty(zt.shape[:2])
+        finite = self._kernel.trajectory_step(
+            *self._arrays,
+            zt,
+            done_t,
+            int(x_dim),
+            float(sigma),
+            float(sigma_y),
+            float(rtol),
+            reward,
+            self._refreshed,
+            self._threads(),
+        )
+        if not finite:
+            raise _nonfinite_reward()
+        return np.ascontiguousarray(reward.T)
 
     def _threads(self) -> int:
         """Threads for this step: torch's intra-op setting, at most one per env."""

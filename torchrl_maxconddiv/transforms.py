@@ -792,6 +792,9 @@ class MaxCondDivPostProc(MaxCondDivTransform):
             raise self._mismatch(self._window_len.numel(), n_rows)
         batch_shape = torch.Size([n_rows])
         held, stepper = self._state(z.shape[-1], z.device, batch_shape)
+        if stepper is not None and self.method == "incremental":
+            reward = stepper.step_trajectory(z, x_dim, self.sigma, self.sigma_y, done)
+            return torch.from_numpy(reward)
         state, rewards = held, []
         for t in range(z.shape[1]):
             state, reward = self._advance(
