@@ -292,11 +292,11 @@ def _make_halfcheetah():
     return GymEnv("HalfCheetah-v5", exclude_current_positions_from_observation=False)
 
 
-def bench_collector(quick: bool) -> list[dict]:
+def bench_collector(quick: bool, rounds: int = 30) -> list[dict]:
     """frames/s of a Collector on 8 HalfCheetah envs (SerialEnv), random actions.
 
     The four collectors live side by side and take turns: each round runs
-    every one for ``SEGMENT`` batches, after a warm-up that fills the 2 tau =
+    every one for a batch (800 frames), after a warm-up that fills the 2 tau =
     400 windows. A setting's overhead is the median over rounds of its frames/s
     against the no-reward collector's in the same round (this VM's slow phases
     last seconds: only neighbouring segments see the same machine).
@@ -305,7 +305,7 @@ def bench_collector(quick: bool) -> list[dict]:
     from torchrl.envs import SerialEnv, TransformedEnv
 
     n_envs, fpb = 8, 800  # 100 steps per env and batch
-    rounds, segment, warmup = (2, 1, 1) if quick else (12, 2, 5)
+    rounds, segment, warmup = (2, 1, 1) if quick else (rounds, 1, 5)
     ds = 18
 
     def make(kind: str):
@@ -394,6 +394,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--skip-collector", action="store_true")
     parser.add_argument(
+        "--rounds", type=int, default=30, help="collector rounds (one batch each)"
+    )
+    parser.add_argument(
         "--envs", nargs="+", default=list(ENV_DIMS), choices=list(ENV_DIMS)
     )
     parser.add_argument("--widths", nargs="+", type=int, default=list(WIDTHS))
@@ -426,7 +429,7 @@ def main(argv: list[str] | None = None) -> int:
         md_table(steps),
     ]
     if not args.skip_collector:
-        coll = bench_collector(args.quick)
+        coll = bench_collector(args.quick, args.rounds)
         write_csv(coll, out / "collector.csv")
         sections += [
             "",
