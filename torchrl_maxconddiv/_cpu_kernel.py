@@ -720,45 +720,22 @@ def gather(z, s_t, a_t, s_next):
     return _put(z, s_t.shape[1] + a_t.shape[1], s_next) & finite
 
 
-# transition_step's outcomes
-STEPPED, NONFINITE_INPUT, BAD_SHAPES, NONFINITE_REWARD = 0, 1, 2, 3
+# prepare_step's outcomes
+READY, NONFINITE_INPUT, BAD_SHAPES = 0, 1, 2
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
-def transition_step(
-    window,
-    anchor,
-    sqnorm,
-    start,
-    length,
-    mant,
-    scale,
-    err,
-    z,
-    s_t,
-    a_t,
-    s_next,
-    step_mask,
-    ended,
-    active,
-    x_dim,
-    sigma,
-    sigma_y,
-    rtol,
-    reward,
-    refreshed,
-    n_chunks,
-):
-    """One env step from the transition's parts: gather, check, step, end.
+@njit(cache=True, error_model="numpy")
+def prepare_step(z, s_t, a_t, s_next, step_mask, ended, active, ends):
+    """A step's inputs from the transition's parts, checked: the first half of
+    the transform's per-step path (:func:`step_and_end` is the second).
 
-    ``s_t``, ``a_t``, ``s_next`` are ``[N, .]`` of any numeric dtypes;
-    ``step_mask`` and ``ended`` ``[N, k]`` bool (an env steps if any of its
-    ``step_mask`` entries is set; its window is emptied after the step if any
-    ``ended`` entry is set and it stepped; ``k = 0`` for ``ended`` ends none).
-    ``active`` is ``[N]`` bool scratch. ``n_chunks > 1`` splits the envs
-    across threads. Returns ``STEPPED``, ``NONFINITE_REWARD`` (stepped, but
-    a reward is NaN or infinite: never from finite inputs), or
-    ``NONFINITE_INPUT`` / ``BAD_SHAPES`` with the state untouched.
+    ``s_t``, ``a_t``, ``s_next`` are ``[N, .]`` of any numeric dtypes,
+    gathered into ``z``; ``step_mask`` and ``ended`` ``[N, k]`` bool, reduced
+    into ``active`` and ``ends`` ``[N]`` (an env steps if any of its
+    ``step_mask`` entries is set, and its window is emptied after the step if
+    any ``ended`` entry is set and it stepped; ``k = 0`` ends none). Returns
+    ``READY``, ``NONFINITE_INPUT`` or ``BAD_SHAPES``. (Compiled per dtype;
+    kept apart from the parallel step, whose compilation takes seconds.)
     """
     n_envs = z.shape[0]
     if (
@@ -776,9 +753,43 @@ def transition_step(
         on = False
         for k in range(step_mask.shape[1]):
             on |= step_mask[n, k]
+        end = False
+        for k in range(ended.shape[1]):
+            end |= ended[n, k]
         active[n] = on
-    # (parallel=True here, not a call of step_kernel_parallel: numba starts
-    # its threads when a parallel function is called from Python)
+        ends[n] = end and on
+    return READY
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
+def step_and_end(
+    window,
+    anchor,
+    sqnorm,
+    start,
+    length,
+    mant,
+    scale,
+    err,
+    z,
+    active,
+    ends,
+    x_dim,
+    sigma,
+    sigma_y,
+    rtol,
+    reward,
+    refreshed,
+    n_chunks,
+):
+    """:func:`step_kernel` of the ``active`` envs (split into ``n_chunks``
+    parallel chunks if more than one), then empties the windows of ``ends``;
+    returns whether every reward is finite (never not, from finite inputs).
+
+    (parallel=True here, not a call of :func:`step_kernel_parallel`: numba
+    starts its threads only when a parallel function is called from Python.)
+    """
+    n_envs = z.shape[0]
     if n_chunks > 1:
         for c in prange(n_chunks):
             step_kernel(
@@ -791,16 +802,12 @@ def transition_step(
             window, anchor, sqnorm, start, length, mant, scale, err, z, active,
             x_dim, sigma, sigma_y, rtol, reward, refreshed, 0, n_envs,
         )  # fmt: skip
-    for n in range(n_envs):
-        end = False
-        for k in range(ended.shape[1]):
-            end |= ended[n, k]
-        if end and active[n]:
-            length[n] = 0
     finite = True
     for n in range(n_envs):
+        if ends[n]:
+            length[n] = 0
         finite &= math.isfinite(reward[n])
-    return STEPPED if finite else NONFINITE_REWARD
+    return finite
 
 
 @njit(cache=True, error_model="numpy", parallel=True)

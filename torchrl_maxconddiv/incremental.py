@@ -447,6 +447,7 @@ class KernelStepper:
         # scratch of step_transitions
         self._z = np.empty(state.window.shape[:2])
         self._active = np.empty(n_envs, dtype=bool)
+        self._ends = np.empty(n_envs, dtype=bool)
         self._everyone2d = np.ones((n_envs, 1), dtype=bool)
         self._no_end = np.zeros((n_envs, 0), dtype=bool)
         from torchrl_maxconddiv import _cpu_kernel  # imports this module
@@ -506,10 +507,11 @@ class KernelStepper:
 
         The per-env-step path of :class:`MaxCondDivTransform`: ``s_t``, ``a_t``,
         ``s_next`` are ``[N, .]`` CPU tensors of any numeric dtypes, gathered
-        into float64, checked, stepped and the ended windows emptied in one
-        compiled call. ``ended`` and ``step_mask`` are bool, ``[N]`` or
-        ``[N, ...]`` (an env counts as ended / stepping if any of its entries
-        is set; ``ended`` counts where the env stepped). Returns the rewards
+        into float64 and checked (one compiled pass per dtype), then stepped
+        and the ended windows emptied (one float64 call). ``ended`` and
+        ``step_mask`` are bool, ``[N]`` or ``[N, ...]`` (an env counts as
+        ended / stepping if any of its entries is set; ``ended`` counts where
+        the env stepped). Returns the rewards
         ``[N]`` (float64), or ``None``, with the state untouched, if a value is
         NaN or infinite (a non-finite reward from finite inputs, a bug, raises
         a RuntimeError).
@@ -526,26 +528,14 @@ class KernelStepper:
             mask = mask.reshape(n_envs, -1)
         if end.ndim != 2 or end.shape[0] != n_envs:
             end = end.reshape(n_envs, -1)
+        kernel = self._kernel
         if any(p.ndim != 2 for p in parts):
-            outcome = self._kernel.BAD_SHAPES
+            outcome = kernel.BAD_SHAPES
         else:
-            reward = np.empty(n_envs)
-            outcome = self._kernel.transition_step(
-                *self._arrays,
-                z,
-                *parts,
-                mask,
-                end,
-                self._active,
-                s_t.shape[1] + a_t.shape[1],
-                float(sigma),
-                float(sigma_y),
-                float(rtol),
-                reward,
-                self._refreshed,
-                self._threads(),
+            outcome = kernel.prepare_step(
+                z, *parts, mask, end, self._active, self._ends
             )
-        if outcome == self._kernel.BAD_SHAPES:
+        if outcome == kernel.BAD_SHAPES:
             raise ValueError(
                 f"step_transitions: s_t, a_t, s_next must be [{n_envs}, .] with "
                 f"{z.shape[1]} columns together (the state's d), and ended and "
@@ -553,9 +543,25 @@ class KernelStepper:
                 f"{[tuple(t.shape) for t in (s_t, a_t, s_next)]}, "
                 f"{end.shape}, {mask.shape}."
             )
-        if outcome == self._kernel.NONFINITE_REWARD:
+        if outcome == kernel.NONFINITE_INPUT:
+            return None
+        reward = np.empty(n_envs)
+        finite = kernel.step_and_end(
+            *self._arrays,
+            z,
+            self._active,
+            self._ends,
+            s_t.shape[1] + a_t.shape[1],
+            float(sigma),
+            float(sigma_y),
+            float(rtol),
+            reward,
+            self._refreshed,
+            self._threads(),
+        )
+        if not finite:
             raise _nonfinite_reward()
-        return reward if outcome == self._kernel.STEPPED else None
+        return reward
 
     def step_trajectory(
         self,
