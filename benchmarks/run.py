@@ -292,7 +292,7 @@ def _make_halfcheetah():
     return GymEnv("HalfCheetah-v5", exclude_current_positions_from_observation=False)
 
 
-def bench_collector(quick: bool, rounds: int = 30) -> list[dict]:
+def bench_collector(quick: bool, rounds: int = 100) -> list[dict]:
     """frames/s of a Collector on 8 HalfCheetah envs (SerialEnv), random actions.
 
     The four collectors live side by side and take turns: each round runs
@@ -394,7 +394,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--skip-collector", action="store_true")
     parser.add_argument(
-        "--rounds", type=int, default=30, help="collector rounds (one batch each)"
+        "--rounds", type=int, default=100, help="collector rounds (one batch each)"
     )
     parser.add_argument(
         "--envs", nargs="+", default=list(ENV_DIMS), choices=list(ENV_DIMS)

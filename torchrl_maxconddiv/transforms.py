@@ -391,10 +391,7 @@ class MaxCondDivTransform(Transform):
             for name, value in zip(self._STATE, fresh, strict=True):
                 setattr(self, name, value.reshape((*batch_shape, *value.shape[1:])))
         elif self._owns_buffers():
-            # same shape, a different batch_shape spelling of it (or first use)
-            cached = self.__dict__["_flat_state"]
-            self.__dict__["_flat_state"] = (*cached[:3], (batch_shape, dim))
-            return cached[2]
+            return self.__dict__["_flat_state"][2]
         for name in self._STATE:
             setattr(self, name, self._buffers[name].clone())
         buffers = tuple(self._buffers[name] for name in self._STATE)
