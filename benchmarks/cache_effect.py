@@ -12,12 +12,16 @@ Writes ``<out>/cache_effect.json``.
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 import numpy as np
 
-from benchmarks.run import env_transitions, machine, step_tds, timeit_interleaved
+from benchmarks.run import (
+    env_transitions,
+    machine,
+    step_tds,
+    timeit_interleaved,
+    write_json,
+)
 from torchrl_maxconddiv import MaxCondDivTransform
 
 
@@ -56,9 +60,7 @@ def main(argv: list[str] | None = None) -> int:
         "state_bytes": sum(b.numel() * b.element_size() for b in transform.buffers()),
     }
     print(result)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "cache_effect.json").write_text(json.dumps(result, indent=2) + "\n")
+    write_json(args.out, "cache_effect.json", result)
     return 0
 
 

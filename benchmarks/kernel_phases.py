@@ -20,14 +20,12 @@ Writes ``<out>/kernel_phases.json``.
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 import numpy as np
 import torch
 from numba import njit, uintp
 
-from benchmarks.run import env_transitions, machine, timeit_interleaved
+from benchmarks.run import env_transitions, machine, timeit_interleaved, write_json
 from torchrl_maxconddiv import _cpu_kernel as kernel
 from torchrl_maxconddiv import incremental as inc
 
@@ -123,10 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         "refresh_share_of_halfcheetah_step": 1
         - t["step_noise"] / t["step_halfcheetah"],
     }
-    print(json.dumps(result, indent=2))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "kernel_phases.json").write_text(json.dumps(result, indent=2) + "\n")
+    print(write_json(args.out, "kernel_phases.json", result).read_text())
     return 0
 
 

@@ -11,13 +11,11 @@ overhead-bound on a CPU).
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 import torch
 from torch.profiler import profile
 
-from benchmarks.run import env_transitions, machine
+from benchmarks.run import env_transitions, machine, write_json
 from torchrl_maxconddiv import incremental as inc
 
 VIEWS = {
@@ -52,10 +50,7 @@ def main(argv=None) -> int:
         "aten_calls_per_step": total,
         "non_view_calls_per_step": kernels,
     }
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "op_count.json").write_text(json.dumps(result, indent=2))
-    print(json.dumps(result, indent=2))
+    print(write_json(args.out, "op_count.json", result).read_text())
     return 0
 
 

@@ -13,12 +13,10 @@ steps with resets and 50-sigma jumps (2 tau = 16). Writes
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
 import torch
 
-from benchmarks.run import env_transitions, machine
+from benchmarks.run import env_transitions, machine, write_json
 from benchmarks.validate_incremental import rollout
 from torchrl_maxconddiv import incremental as inc
 from torchrl_maxconddiv.batched import trajectory_ccsd
@@ -59,11 +57,7 @@ def main(argv=None) -> int:
             }
         )
         print(rows[-1], flush=True)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "refresh_rate.json").write_text(
-        json.dumps({"machine": machine(), "rows": rows}, indent=2)
-    )
+    write_json(args.out, "refresh_rate.json", {"machine": machine(), "rows": rows})
     return 0
 
 

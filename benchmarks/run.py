@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import os
 import platform
 import subprocess
@@ -364,6 +365,15 @@ def bench_collector(quick: bool, rounds: int = 100) -> list[dict]:
     for row in rows:
         print(_fmt_row(row), flush=True)
     return rows
+
+
+def write_json(out: str | Path, name: str, result: dict) -> Path:
+    """Writes ``result`` to ``<out>/<name>`` (indented JSON), creating ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / name
+    path.write_text(json.dumps(result, indent=2) + "\n")
+    return path
 
 
 def write_csv(rows: list[dict], path: Path) -> None:

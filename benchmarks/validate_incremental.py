@@ -14,13 +14,11 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import time
-from pathlib import Path
 
 import torch
 
-from benchmarks.run import machine
+from benchmarks.run import machine, write_json
 from torchrl_maxconddiv import incremental as inc
 from torchrl_maxconddiv.batched import trajectory_ccsd
 
@@ -90,12 +88,10 @@ def main(argv=None) -> int:
             }
         )
         print(rows[-1], flush=True)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     info = machine()
-    (out / "incremental_accuracy.json").write_text(
-        json.dumps({"machine": info, "rows": rows}, indent=2)
-    )
+    out = write_json(
+        args.out, "incremental_accuracy.json", {"machine": info, "rows": rows}
+    ).parent
     lines = [
         "# Incremental path: accuracy over long runs",
         "",

@@ -182,10 +182,10 @@ class TestCpuKernel:
         from torchrl_maxconddiv import _cpu_kernel
 
         calls = []
-        original = _cpu_kernel.step_kernel
+        original = _cpu_kernel.step_and_end  # the kernel's entry from Python
         monkeypatch.setattr(
             _cpu_kernel,
-            "step_kernel",
+            "step_and_end",
             lambda *a: calls.append(1) or original(*a),
         )
         z, _ = random_rollout(1, 3, 2, 1, seed=0)

@@ -669,36 +669,6 @@ def step_kernel(
         reward[n] = (total[0] - total[1]) + (total[2] - total[3])
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
-def step_kernel_parallel(
-    window,
-    anchor,
-    sqnorm,
-    start,
-    length,
-    mant,
-    scale,
-    err,
-    z,
-    active,
-    x_dim,
-    sigma,
-    sigma_y,
-    rtol,
-    reward,
-    refreshed,
-    n_chunks,
-):
-    """:func:`step_kernel` with the envs split into ``n_chunks`` parallel chunks."""
-    n_envs = window.shape[0]
-    for c in prange(n_chunks):
-        step_kernel(
-            window, anchor, sqnorm, start, length, mant, scale, err, z, active,
-            x_dim, sigma, sigma_y, rtol, reward, refreshed,
-            c * n_envs // n_chunks, (c + 1) * n_envs // n_chunks,
-        )  # fmt: skip
-
-
 @njit(cache=True, error_model="numpy", inline="always")
 def _put(z, col, part):
     finite = True
@@ -783,11 +753,11 @@ def step_and_end(
     n_chunks,
 ):
     """:func:`step_kernel` of the ``active`` envs (split into ``n_chunks``
-    parallel chunks if more than one), then empties the windows of ``ends``;
-    returns whether every reward is finite (never not, from finite inputs).
-
-    (parallel=True here, not a call of :func:`step_kernel_parallel`: numba
-    starts its threads only when a parallel function is called from Python.)
+    parallel chunks if more than one: same arithmetic per env, bit-identical),
+    then empties the windows of ``ends``; returns whether every reward is
+    finite (never not, from finite inputs). The one parallel per-step entry:
+    numba starts its threads only when a parallel function is called from
+    Python, so it must not be called from other jitted code.
     """
     n_envs = z.shape[0]
     if n_chunks > 1:
@@ -872,7 +842,7 @@ _threads = [0]  # the last count set here (numba.get_num_threads costs ~0.1 ms)
 
 
 def set_threads(n: int) -> None:
-    """Threads of :func:`step_kernel_parallel` from now on (a numba setting)."""
+    """Threads of the parallel kernels from now on (a numba setting)."""
     if _threads[0] != n:
         numba.set_num_threads(n)
         _threads[0] = n

@@ -448,6 +448,7 @@ class KernelStepper:
         self._z = np.empty(state.window.shape[:2])
         self._active = np.empty(n_envs, dtype=bool)
         self._ends = np.empty(n_envs, dtype=bool)
+        self._no_ends = np.zeros(n_envs, dtype=bool)
         self._everyone2d = np.ones((n_envs, 1), dtype=bool)
         self._no_end = np.zeros((n_envs, 0), dtype=bool)
         from torchrl_maxconddiv import _cpu_kernel  # imports this module
@@ -478,18 +479,17 @@ class KernelStepper:
             active = active.numpy()
         z = z.detach().to(device="cpu", dtype=torch.float64).reshape(n_envs, -1)
         reward = torch.empty(n_envs, dtype=torch.float64)
-        args = (
-            *self._arrays,
-            z.contiguous().numpy(),
-            active,
-            int(x_dim),
-            float(sigma),
-            float(sigma_y),
-            float(rtol),
+        inputs = (z.contiguous().numpy(), active, self._no_ends)
+        # (finiteness is the caller's to check, as for the torch step)
+        self._launch(
+            self._kernel.step_and_end,
+            inputs,
+            x_dim,
+            sigma,
+            sigma_y,
+            rtol,
             reward.numpy(),
-            self._refreshed,
         )
-        self._run(args)
         return reward
 
     def step_transitions(
@@ -546,20 +546,11 @@ class KernelStepper:
         if outcome == kernel.NONFINITE_INPUT:
             return None
         reward = np.empty(n_envs)
-        finite = kernel.step_and_end(
-            *self._arrays,
-            z,
-            self._active,
-            self._ends,
-            s_t.shape[1] + a_t.shape[1],
-            float(sigma),
-            float(sigma_y),
-            float(rtol),
-            reward,
-            self._refreshed,
-            self._threads(),
-        )
-        if not finite:
+        x_dim = s_t.shape[1] + a_t.shape[1]
+        inputs = (z, self._active, self._ends)
+        if not self._launch(
+            kernel.step_and_end, inputs, x_dim, sigma, sigma_y, rtol, reward
+        ):
             raise _nonfinite_reward()
         return reward
 
@@ -595,19 +586,8 @@ class KernelStepper:
         zt = zt.contiguous().numpy()
         done_t = done.to(device="cpu", dtype=torch.bool).T.contiguous().numpy()
         reward = np.empty(zt.shape[:2])
-        finite = self._kernel.trajectory_step(
-            *self._arrays,
-            zt,
-            done_t,
-            int(x_dim),
-            float(sigma),
-            float(sigma_y),
-            float(rtol),
-            reward,
-            self._refreshed,
-            self._threads(),
-        )
-        if not finite:
+        kernel = self._kernel.trajectory_step
+        if not self._launch(kernel, (zt, done_t), x_dim, sigma, sigma_y, rtol, reward):
             raise _nonfinite_reward()
         return np.ascontiguousarray(reward.T)
 
@@ -618,9 +598,17 @@ class KernelStepper:
             self._kernel.set_threads(threads)
         return threads
 
-    def _run(self, args: tuple) -> None:
-        threads = self._threads()
-        if threads > 1:
-            self._kernel.step_kernel_parallel(*args, threads)
-        else:
-            self._kernel.step_kernel(*args, 0, self._n_envs)
+    def _launch(self, kernel, inputs, x_dim, sigma, sigma_y, rtol, reward) -> bool:
+        """``kernel(state arrays, *inputs, scalars, reward, refreshed, threads)``:
+        the argument order of the parallel kernels."""
+        return kernel(
+            *self._arrays,
+            *inputs,
+            int(x_dim),
+            float(sigma),
+            float(sigma_y),
+            float(rtol),
+            reward,
+            self._refreshed,
+            self._threads(),
+        )

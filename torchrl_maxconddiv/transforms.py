@@ -600,12 +600,9 @@ class MaxCondDivTransform(Transform):
         if len(batch_shape) != 1:
             n = batch_shape.numel()
             s_t, a_t, s_next = (t.reshape(n, -1) for t in (s_t, a_t, s_next))
-        gathered = _GATHERED
-        if not (s_t.dtype in gathered and a_t.dtype in gathered) or (
-            s_next.dtype not in gathered
-        ):
+        if any(t.dtype not in _GATHERED for t in (s_t, a_t, s_next)):
             s_t, a_t, s_next = (
-                t if t.dtype in gathered else t.to(torch.float64)
+                t if t.dtype in _GATHERED else t.to(torch.float64)
                 for t in (s_t, a_t, s_next)
             )
         reward = stepper.step_transitions(
