@@ -436,3 +436,27 @@ class TestCpuKernel:
                 1.0,
                 backend="cpu_kernel",
             )
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_refresh_simulation_counts_the_kernels_refreshes(seed):
+    """``benchmarks.refresh_what_if`` models the kernel's refresh rule: its
+    ``running`` bookkeeping refreshes the rows the kernel refreshes (up to
+    kernel values a few ulps apart deciding a borderline bound), so its
+    ``top_rest`` figure is a like-for-like estimate."""
+    from benchmarks.refresh_what_if import simulate
+
+    rng = np.random.default_rng(seed)
+    width, x_dim, y_dim = 40, 3, 2
+    z = np.cumsum(1.5 * rng.normal(size=(width + 300, x_dim + y_dim)), 0)
+    state = inc.init_state(1, width, x_dim + y_dim)
+    stepper = inc.KernelStepper(state)
+    refreshed = 0
+    for t, row in enumerate(torch.from_numpy(z)):
+        stepper(row[None], x_dim, 1.0, 1.0)
+        refreshed += int(stepper.refreshed[0]) if t >= width else 0
+    sim = simulate(z - z[0], x_dim=x_dim, width=width)
+    kernel_rate = refreshed / 300
+    assert kernel_rate > 2  # the walk makes the refreshes this compares
+    assert sim["running_rows_per_step"] == pytest.approx(kernel_rate, rel=0.01)
+    assert sim["top_rest_rows_per_step"] < sim["running_rows_per_step"]
