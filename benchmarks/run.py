@@ -38,7 +38,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from torch import nn
-from torchrl.envs.transforms import RNDTransform
+from torchrl.envs.transforms import RNDTransform, Transform
 
 from benchmarks.paper_naive import paper_step
 from torchrl_maxconddiv import MaxCondDivPostProc, MaxCondDivTransform, ccsd
@@ -293,14 +293,41 @@ def _make_halfcheetah():
     return GymEnv("HalfCheetah-v5", exclude_current_positions_from_observation=False)
 
 
+class _NoOp(Transform):
+    """A transform that changes nothing: what a TransformedEnv costs by itself."""
+
+    def _step(self, tensordict, next_tensordict):
+        return next_tensordict
+
+
+class _Timed:
+    """Wraps a callable, summing the seconds spent in it."""
+
+    def __init__(self, fn):
+        self.fn, self.seconds = fn, 0.0
+
+    def __call__(self, *args):
+        start = time.perf_counter()
+        try:
+            return self.fn(*args)
+        finally:
+            self.seconds += time.perf_counter() - start
+
+
 def bench_collector(quick: bool, rounds: int = 100) -> list[dict]:
     """frames/s of a Collector on 8 HalfCheetah envs (SerialEnv), random actions.
 
-    The four collectors live side by side and take turns: each round runs
-    every one for a batch (800 frames), after a warm-up that fills the 2 tau =
-    400 windows. A setting's overhead is the median over rounds of its frames/s
+    The collectors live side by side and take turns: each round runs every one
+    for a batch (800 frames), after a warm-up that fills the 2 tau = 400
+    windows. A setting's overhead is the median over rounds of its frames/s
     against the no-reward collector's in the same round (this VM's slow phases
-    last seconds: only neighbouring segments see the same machine).
+    last seconds: only neighbouring segments see the same machine); "best vs
+    best" compares the settings' fastest batches. A no-op ``Transform`` in a
+    ``TransformedEnv`` shows what TorchRL's transform plumbing costs by itself;
+    ``in_reward_us_per_frame`` is the time spent inside the reward's own code
+    (the transform's ``_step``, or the post-processor) per frame, timed around
+    it during the rounds, and ``in_reward_share`` that time over the
+    no-reward collector's median time per frame.
     """
     from torchrl.collectors import Collector
     from torchrl.envs import SerialEnv, TransformedEnv
@@ -308,22 +335,26 @@ def bench_collector(quick: bool, rounds: int = 100) -> list[dict]:
     n_envs, fpb = 8, 800  # 100 steps per env and batch
     rounds, segment, warmup = (2, 1, 1) if quick else (rounds, 1, 5)
     ds = 18
+    timers = {}
 
     def make(kind: str):
         env = SerialEnv(n_envs, _make_halfcheetah)
         postproc = None
-        if kind == "maxconddiv (env transform)":
-            env = TransformedEnv(env, MaxCondDivTransform(tau=200, sigma=1.0))
+        transform = None
+        if kind == "no-op transform (env)":
+            env = TransformedEnv(env, _NoOp())
+        elif kind == "maxconddiv (env transform)":
+            transform = MaxCondDivTransform(tau=200, sigma=1.0)
         elif kind == "maxconddiv (collector postproc)":
-            postproc = MaxCondDivPostProc(tau=200, sigma=1.0)
+            postproc = timers[kind] = _Timed(MaxCondDivPostProc(tau=200, sigma=1.0))
         elif kind == "rnd (env transform)":
-            env = TransformedEnv(
-                env,
-                RNDTransform(
-                    nn.Sequential(nn.Linear(ds, 64), nn.ReLU(), nn.Linear(64, 64)),
-                    nn.Sequential(nn.Linear(ds, 64), nn.ReLU(), nn.Linear(64, 64)),
-                ),
+            transform = RNDTransform(
+                nn.Sequential(nn.Linear(ds, 64), nn.ReLU(), nn.Linear(64, 64)),
+                nn.Sequential(nn.Linear(ds, 64), nn.ReLU(), nn.Linear(64, 64)),
             )
+        if transform is not None:
+            env = TransformedEnv(env, transform)
+            transform._step = timers[kind] = _Timed(transform._step)
         env.set_seed(0)
         return Collector(
             env, None, frames_per_batch=fpb, total_frames=-1, postproc=postproc
@@ -331,6 +362,7 @@ def bench_collector(quick: bool, rounds: int = 100) -> list[dict]:
 
     kinds = [
         "none",
+        "no-op transform (env)",
         "maxconddiv (env transform)",
         "maxconddiv (collector postproc)",
         "rnd (env transform)",
@@ -340,6 +372,8 @@ def bench_collector(quick: bool, rounds: int = 100) -> list[dict]:
     for it in iters.values():
         for _ in range(warmup):
             next(it)
+    for timer in timers.values():
+        timer.seconds = 0.0
     fps = {kind: [] for kind in kinds}
     for _ in range(rounds):
         for kind, it in iters.items():
@@ -350,18 +384,27 @@ def bench_collector(quick: bool, rounds: int = 100) -> list[dict]:
     for c in collectors.values():
         c.shutdown()
     base = np.array(fps["none"])
-    rows = [
-        {
-            "setting": k,
-            "frames_per_s_best": max(v),
-            "frames_per_s_median": float(np.median(v)),
-            "overhead_vs_none": float(np.median(1 - np.array(v) / base)),
-            "overhead_min": float(np.min(1 - np.array(v) / base)),
-            "overhead_max": float(np.max(1 - np.array(v) / base)),
-            "rounds": rounds,
-        }
-        for k, v in fps.items()
-    ]
+    frame_us = 1e6 / float(np.median(base))
+    rows = []
+    for k, v in fps.items():
+        v = np.array(v)
+        in_reward = (
+            1e6 * timers[k].seconds / (rounds * segment * fpb) if k in timers else 0.0
+        )
+        rows.append(
+            {
+                "setting": k,
+                "frames_per_s_best": float(v.max()),
+                "frames_per_s_median": float(np.median(v)),
+                "overhead_vs_none": float(np.median(1 - v / base)),
+                "overhead_min": float(np.min(1 - v / base)),
+                "overhead_max": float(np.max(1 - v / base)),
+                "best_vs_best": float(1 - v.max() / base.max()),
+                "in_reward_us_per_frame": in_reward,
+                "in_reward_share": in_reward / frame_us,
+                "rounds": rounds,
+            }
+        )
     for row in rows:
         print(_fmt_row(row), flush=True)
     return rows
