@@ -38,6 +38,26 @@ def _all_finite(t: Tensor) -> bool:
     return bool(torch.isfinite(t).all())
 
 
+def _get(tensordict: TensorDictBase, key: NestedKey, default=None):
+    """``tensordict.get(key, default)``, by the string lookup for a string key.
+
+    The per-step path reads five entries and writes one; the public ``get`` and
+    ``set`` first work out the key's form. TorchRL's own step helpers
+    (``torchrl.envs.utils``) call the string methods directly, as here.
+    """
+    if type(key) is str:
+        return tensordict._get_str(key, default)
+    return tensordict.get(key, default)
+
+
+def _set(tensordict: TensorDictBase, key: NestedKey, value: Tensor) -> None:
+    """``tensordict.set(key, value)`` (validated as ``set`` does), see :func:`_get`."""
+    if type(key) is str:
+        tensordict._set_str(key, value, inplace=False, validated=False)
+    else:
+        tensordict.set(key, value)
+
+
 # dtypes the CPU kernel's gather reads as they are (others, e.g. bfloat16 or a
 # bool one-hot, are cast to float64 first)
 _GATHERED = (torch.float64, torch.float32, torch.int64, torch.int32, torch.uint8)
@@ -282,9 +302,17 @@ class MaxCondDivTransform(Transform):
     # ----------------------------------------------------------------- state
     def _features(self, tensordict: TensorDictBase, where: str) -> Tensor:
         nb = tensordict.batch_dims
+        if len(self.in_keys) == 1:  # the common case, every env step: no loop
+            value = _get(tensordict, self.in_keys[0])
+            if (
+                value is not None
+                and value.dim() == nb + 1
+                and value.is_floating_point()
+            ):
+                return value
         parts = []
         for key in self.in_keys:
-            value = tensordict.get(key, None)
+            value = _get(tensordict, key)
             if value is None:
                 raise KeyError(
                     f"MaxCondDivTransform: observation key {key!r} not found in the "
@@ -302,7 +330,7 @@ class MaxCondDivTransform(Transform):
         return torch.cat(parts, -1) if len(parts) > 1 else parts[0]
 
     def _action(self, tensordict: TensorDictBase) -> Tensor:
-        action = tensordict.get(self.action_key, None)
+        action = _get(tensordict, self.action_key)
         if action is None:
             raise KeyError(
                 f"MaxCondDivTransform: action key {self.action_key!r} not found in "
@@ -508,7 +536,7 @@ class MaxCondDivTransform(Transform):
         )
 
     def _done(self, next_tensordict: TensorDictBase) -> Tensor:
-        done = next_tensordict.get(self.done_key, None)
+        done = _get(next_tensordict, self.done_key)
         if done is None:
             raise KeyError(
                 f"MaxCondDivTransform: done key {self.done_key!r} not found in the "
@@ -521,7 +549,7 @@ class MaxCondDivTransform(Transform):
     ) -> TensorDictBase:
         """Writes ``reward`` (``[*batch]``, or the kernel's flat float64 array)
         under ``out_key``, shaped and typed as the env's reward."""
-        extrinsic = next_tensordict.get(self.reward_key, None)
+        extrinsic = _get(next_tensordict, self.reward_key)
         is_array = isinstance(reward, np.ndarray)  # (numpy: cheaper on a few values)
         size = reward.size if is_array else reward.numel()
         if extrinsic is not None and extrinsic.numel() == size:
@@ -538,7 +566,7 @@ class MaxCondDivTransform(Transform):
                 intrinsic = torch.from_numpy(reward).reshape(shape).to(dtype)
         else:
             intrinsic = reward.reshape(shape).to(dtype)
-        next_tensordict.set(self.out_key, intrinsic)
+        _set(next_tensordict, self.out_key, intrinsic)
         if self.mixes_reward:
             if extrinsic is None:
                 raise KeyError(
@@ -596,7 +624,7 @@ class MaxCondDivTransform(Transform):
         if stepper is None:
             return None
         done = self._done(next_tensordict)
-        mask = tensordict.get("_step", None)
+        mask = _get(tensordict, "_step")
         if len(batch_shape) != 1:
             n = batch_shape.numel()
             s_t, a_t, s_next = (t.reshape(n, -1) for t in (s_t, a_t, s_next))
