@@ -4,10 +4,10 @@
 
 One thread, timed in alternation (``benchmarks.run.timeit_interleaved``):
 
-- the distance sweep of 3 queries over a full window (``_sqdist3``, four
+- the distance sweep of 3 queries over a full window (``_sqdist``, four
   coordinates per pass) against the same sweep one coordinate per pass
   (written here: the kernel's sweep before it was blocked), and the one-query
-  sweep of single-row refreshes (``_sqdist1``);
+  sweep of single-row refreshes (``_sqdist`` with ``nq = 1``);
 - the kernel rows (sweep, log-kernels, six exp rows: ``_kernel_rows``);
 - the whole step per env-step on HalfCheetah transitions (random actions,
   rounded as in the paper; sigma = 1), and on Gaussian noise of the same shape
@@ -88,14 +88,14 @@ def main(argv: list[str] | None = None) -> int:
     step_noise, refreshed_noise = stepping(noise)
     t = timeit_interleaved(
         {
-            "sweep_3_queries": lambda: kernel._sqdist3(
-                window, queries, 0, WIDTH, X_DIM, sq
+            "sweep_3_queries": lambda: kernel._sqdist(
+                window, queries, 3, 0, WIDTH, X_DIM, sq
             ),
             "sweep_3_queries_per_coordinate": lambda: sweep_per_coordinate(
                 window, queries, 0, WIDTH, X_DIM, sq
             ),
-            "sweep_1_query": lambda: kernel._sqdist1(
-                window, queries[0], 0, WIDTH, X_DIM, sq
+            "sweep_1_query": lambda: kernel._sqdist(
+                window, queries, 1, 0, WIDTH, X_DIM, sq
             ),
             "kernel_rows": lambda: kernel._kernel_rows(
                 window, queries, 0, WIDTH, X_DIM, 0.5, 0.5, sq, *rows, bits

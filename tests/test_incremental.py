@@ -317,7 +317,7 @@ class TestCpuKernel:
         data=st.data(),
     )
     def test_distance_sweeps_equal_the_plain_formula(self, dim, width, seed, data):
-        from torchrl_maxconddiv._cpu_kernel import _sqdist1, _sqdist3
+        from torchrl_maxconddiv._cpu_kernel import _sqdist
 
         x_dim = data.draw(st.integers(0, dim))
         lo = data.draw(st.integers(0, width - 1))
@@ -327,8 +327,8 @@ class TestCpuKernel:
         queries = rng.normal(size=(3, dim)) * rng.uniform(0.1, 30.0)
         out3 = np.full((6, width), np.nan)
         out1 = np.full((6, width), np.nan)
-        _sqdist3(window, queries, lo, hi, x_dim, out3)
-        _sqdist1(window, queries[1], lo, hi, x_dim, out1)
+        _sqdist(window, queries, 3, lo, hi, x_dim, out3)
+        _sqdist(window, queries[1:2], 1, lo, hi, x_dim, out1)
         for r in range(3):
             diff = window[:, lo:hi] - queries[r][:, None]
             for part, rows in ((0, slice(0, x_dim)), (1, slice(x_dim, dim))):

@@ -109,14 +109,21 @@ def _vexp(x, out, bits, lo, hi):
 
 
 @njit(cache=True, error_model="numpy", fastmath=_FAST, inline="always")
-def _sq4(window, queries, k, row, lo, hi, out):
-    """Adds coordinates ``k..k+3``' squared differences to ``out[row + 2 r]``."""
+def _sq4(window, queries, nq, k, row, lo, hi, out):
+    """Adds coordinates ``k..k+3``' squared differences to ``out[row + 2 r]``
+    for the first ``nq`` (1 or 3) queries."""
     a0, a1, a2, a3 = (
         queries[0, k],
         queries[0, k + 1],
         queries[0, k + 2],
         queries[0, k + 3],
     )
+    if nq == 1:
+        for j in range(lo, hi):
+            t0, t1 = window[k, j] - a0, window[k + 1, j] - a1
+            t2, t3 = window[k + 2, j] - a2, window[k + 3, j] - a3
+            out[row, j] += (t0 * t0 + t1 * t1) + (t2 * t2 + t3 * t3)
+        return
     b0, b1, b2, b3 = (
         queries[1, k],
         queries[1, k + 1],
@@ -141,9 +148,16 @@ def _sq4(window, queries, k, row, lo, hi, out):
 
 
 @njit(cache=True, error_model="numpy", fastmath=_FAST, inline="always")
-def _sq1(window, queries, k, row, lo, hi, out):
-    """Adds coordinate ``k``'s squared differences to ``out[row + 2 r]``."""
-    q0, q1, q2 = queries[0, k], queries[1, k], queries[2, k]
+def _sq1(window, queries, nq, k, row, lo, hi, out):
+    """Adds coordinate ``k``'s squared differences to ``out[row + 2 r]`` for
+    the first ``nq`` (1 or 3) queries."""
+    q0 = queries[0, k]
+    if nq == 1:
+        for j in range(lo, hi):
+            t0 = window[k, j] - q0
+            out[row, j] += t0 * t0
+        return
+    q1, q2 = queries[1, k], queries[2, k]
     for j in range(lo, hi):
         w = window[k, j]
         t0, t1, t2 = w - q0, w - q1, w - q2
@@ -153,44 +167,20 @@ def _sq1(window, queries, k, row, lo, hi, out):
 
 
 @njit(cache=True, error_model="numpy", fastmath=_FAST)
-def _sqdist1(window, query, lo, hi, x_dim, out):
-    """:func:`_sqdist3` of one query (``[d]``): ``out[0]``, ``out[1]``."""
-    ulo, uhi = uintp(lo), uintp(hi)
-    for r in range(2):
-        for j in range(ulo, uhi):
-            out[r, j] = 0.0
-    for part in range(2):
-        k = 0 if part == 0 else x_dim
-        k_end = x_dim if part == 0 else window.shape[0]
-        row = uintp(part)
-        while k + 4 <= k_end:
-            q0, q1, q2, q3 = query[k], query[k + 1], query[k + 2], query[k + 3]
-            for j in range(ulo, uhi):
-                t0, t1 = window[k, j] - q0, window[k + 1, j] - q1
-                t2, t3 = window[k + 2, j] - q2, window[k + 3, j] - q3
-                out[row, j] += (t0 * t0 + t1 * t1) + (t2 * t2 + t3 * t3)
-            k += 4
-        while k < k_end:
-            q0 = query[k]
-            for j in range(ulo, uhi):
-                t0 = window[k, j] - q0
-                out[row, j] += t0 * t0
-            k += 1
+def _sqdist(window, queries, nq, lo, hi, x_dim, out):
+    """Squared x and y distances of the first ``nq`` (1 or 3) queries to the
+    window slots ``lo..hi-1``.
 
-
-@njit(cache=True, error_model="numpy", fastmath=_FAST)
-def _sqdist3(window, queries, lo, hi, x_dim, out):
-    """Squared x and y distances of 3 queries to the window slots ``lo..hi-1``.
-
-    ``window`` is ``[d, W]``, ``queries`` ``[3, d]``; ``out[2 r]`` and
+    ``window`` is ``[d, W]``, ``queries`` ``[>= nq, d]``; ``out[2 r]`` and
     ``out[2 r + 1]`` get query ``r``'s x and y parts. One sweep over the slots
-    per four coordinates, for all three queries (their partial sums stay in
-    registers: 1.5x faster than a sweep per coordinate, measured at d = 40).
+    per four coordinates, for all the queries (their partial sums stay in
+    registers: 1.4-1.9x faster than a sweep per coordinate, measured at
+    d = 40; a row refreshed alone gets the one-query sweep).
     """
     # Unsigned indices: numba then drops its negative-index wraparound, which
     # would keep LLVM from vectorising these loops (4x slower, measured).
     ulo, uhi = uintp(lo), uintp(hi)
-    for r in range(6):
+    for r in range(2 * nq):
         for j in range(ulo, uhi):
             out[r, j] = 0.0
     for part in range(2):
@@ -198,10 +188,10 @@ def _sqdist3(window, queries, lo, hi, x_dim, out):
         k_end = x_dim if part == 0 else window.shape[0]
         row = uintp(part)
         while k + 4 <= k_end:
-            _sq4(window, queries, k, row, ulo, uhi, out)
+            _sq4(window, queries, nq, k, row, ulo, uhi, out)
             k += 4
         while k < k_end:
-            _sq1(window, queries, k, row, ulo, uhi, out)
+            _sq1(window, queries, nq, k, row, ulo, uhi, out)
             k += 1
 
 
@@ -218,10 +208,7 @@ def _kernel_rows(
     for lo, hi in ((s1, min(s1 + n, width)), (0, max(s1 + n - width, 0))):
         if hi <= lo:
             continue
-        if nq == 1:
-            _sqdist1(window, queries[0], lo, hi, x_dim, sq)
-        else:
-            _sqdist3(window, queries, lo, hi, x_dim, sq)
+        _sqdist(window, queries, 1 if nq == 1 else 3, lo, hi, x_dim, sq)
         for r in range(uintp(nq)):
             for j in range(uintp(lo), uintp(hi)):
                 log_k[r, j] = -cx * sq[2 * r, j]

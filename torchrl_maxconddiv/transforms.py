@@ -302,14 +302,6 @@ class MaxCondDivTransform(Transform):
     # ----------------------------------------------------------------- state
     def _features(self, tensordict: TensorDictBase, where: str) -> Tensor:
         nb = tensordict.batch_dims
-        if len(self.in_keys) == 1:  # the common case, every env step: no loop
-            value = _get(tensordict, self.in_keys[0])
-            if (
-                value is not None
-                and value.dim() == nb + 1
-                and value.is_floating_point()
-            ):
-                return value
         parts = []
         for key in self.in_keys:
             value = _get(tensordict, key)
