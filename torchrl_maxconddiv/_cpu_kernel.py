@@ -200,7 +200,7 @@ def _kernel_rows(
     window, queries, s1, n, x_dim, cx, cy, sq, log_k, log_kl, e_k, e_kl, bits, nq=3
 ):
     """log K, log KL and their exps, ``[3, W]``, of the first ``nq`` (1 to 3)
-    of 3 queries over ages ``< n`` (one query has a sweep of its own).
+    of 3 queries over ages ``< n`` (one query: the one-query sweep).
 
     Ages ``0..n-1`` are the slots ``s1, s1 + 1, ...`` (mod W): one or two ranges.
     """
