@@ -218,21 +218,21 @@ class TestSimulate:
         assert 0.75 * steps < (final**2).mean() < 1.25 * steps
         assert 0.75 < final.mean() / math.sqrt(math.pi * steps / 4) < 1.25
 
-    def test_maxcondiv_last_split_is_radial_and_random_is_not(self):
+    def test_maxconddiv_last_split_is_radial_and_random_is_not(self):
         r = te.run_thought_experiment(
-            ["random", "maxcondiv"], trials=10, steps=60, split="last"
+            ["random", "maxconddiv"], trials=10, steps=60, split="last"
         )
         random_r = r["metrics"]["random"]["radialness_mean"]
-        cond_r = r["metrics"]["maxcondiv"]["radialness_mean"]
+        cond_r = r["metrics"]["maxconddiv"]["radialness_mean"]
         # Random: about sqrt(pi / 240) = 0.11. A greedy choice replaced by a
         # random one would be as low; the paper's fireworks are near 1.
         assert random_r < 0.3
         assert cond_r > 0.8 and cond_r > 3 * random_r
 
-    def test_maxjdiv_halves_is_radial_and_maxcondiv_halves_is_not(self):
-        r = te.run_thought_experiment(["maxjdiv", "maxcondiv"], trials=10, steps=60)
+    def test_maxjdiv_halves_is_radial_and_maxconddiv_halves_is_not(self):
+        r = te.run_thought_experiment(["maxjdiv", "maxconddiv"], trials=10, steps=60)
         assert r["metrics"]["maxjdiv"]["radialness_mean"] > 0.8
-        assert r["metrics"]["maxcondiv"]["radialness_mean"] < 0.4
+        assert r["metrics"]["maxconddiv"]["radialness_mean"] < 0.4
 
 
 class TestRunThoughtExperiment:
@@ -251,9 +251,9 @@ class TestRunThoughtExperiment:
 
     def test_a_subset_of_policies_reproduces_the_full_run(self):
         full = te.run_thought_experiment(trials=2, steps=20, seed=3)
-        one = te.run_thought_experiment(["maxcondiv"], trials=2, steps=20, seed=3)
+        one = te.run_thought_experiment(["maxconddiv"], trials=2, steps=20, seed=3)
         np.testing.assert_array_equal(
-            one["trajectories"]["maxcondiv"], full["trajectories"]["maxcondiv"]
+            one["trajectories"]["maxconddiv"], full["trajectories"]["maxconddiv"]
         )
 
     def test_metrics_of_a_straight_line_and_of_a_return(self):
@@ -355,3 +355,13 @@ class TestMain:
         assert te.main(["--trials", "many", "--out", "x"]) == 2
         assert te.main([]) == 2  # --out is required
         assert "--out" in capsys.readouterr().err
+
+    def test_usage_line_names_the_command_it_was_called_as(self, capsys):
+        assert te.main(["--help"], prog="maxconddiv thought-experiment") == 0
+        assert capsys.readouterr().out.startswith(
+            "usage: maxconddiv thought-experiment "
+        )
+        assert te.main(["--help"]) == 0
+        assert capsys.readouterr().out.startswith(
+            "usage: python -m torchrl_maxconddiv.experiments.thought_experiment"
+        )

@@ -6,7 +6,7 @@ policies are compared over ``trials`` trials each:
 
 ``random``
     a direction drawn uniformly from :math:`[0, 2\pi)`.
-``maxent``, ``maxjdiv``, ``maxcondiv``
+``maxent``, ``maxjdiv``, ``maxconddiv``
     the paper's "retrospective step": a greedy one-step choice. At every step the
     agent draws ``n_directions`` candidate directions, evenly spaced and rotated
     together by one random offset in :math:`[0, 2\pi / K)` (fresh for every trial
@@ -23,7 +23,7 @@ Objectives:
     a cell centre and every move leaves the current cell or enters a neighbour).
 ``maxjdiv``
     :func:`torchrl_maxconddiv.joint_csd` of the FIFO window.
-``maxcondiv``
+``maxconddiv``
     :func:`torchrl_maxconddiv.ccsd` of the FIFO window.
 ``maxent_kde`` (an ablation, not in the default run)
     the Rényi-2 entropy of a Gaussian KDE (width ``sigma``) of all visited
@@ -89,7 +89,7 @@ __all__ = [
 ]
 
 #: The paper's policies, in the order of its Fig. 2 (the default run).
-POLICIES: tuple[str, ...] = ("random", "maxent", "maxjdiv", "maxcondiv")
+POLICIES: tuple[str, ...] = ("random", "maxent", "maxjdiv", "maxconddiv")
 #: Every policy: the paper's, then ablations (``maxent_kde``: see
 #: :func:`kde_entropy_scores`).
 ALL_POLICIES: tuple[str, ...] = (*POLICIES, "maxent_kde")
@@ -100,12 +100,12 @@ _LABELS = {
     "random": "Random",
     "maxent": "MaxEnt",
     "maxjdiv": "MaxJDiv",
-    "maxcondiv": "MaxCondDiv",
+    "maxconddiv": "MaxCondDiv",
     "maxent_kde": "MaxEnt (KDE Rényi-2)",
 }
 _DIVERGENCES: dict[str, Callable[..., Tensor]] = {
     "maxjdiv": joint_csd,
-    "maxcondiv": ccsd,
+    "maxconddiv": ccsd,
 }
 Split = Literal["halves", "last"]
 #: The former/current splits of the divergence window (see :func:`window_scores`).
@@ -326,7 +326,7 @@ def simulate(
         steps: moves per trial.
         generator: the only source of randomness.
         n_directions: candidates per step of the greedy policies.
-        sigma: kernel width of ``maxjdiv``, ``maxcondiv`` and ``maxent_kde``.
+        sigma: kernel width of ``maxjdiv``, ``maxconddiv`` and ``maxent_kde``.
         window: their window size ``2 tau``.
         split: their former/current split (see :func:`window_scores`).
 
@@ -335,7 +335,7 @@ def simulate(
 
     Examples:
         >>> g = torch.Generator().manual_seed(0)
-        >>> simulate("maxcondiv", trials=2, steps=5, generator=g).shape
+        >>> simulate("maxconddiv", trials=2, steps=5, generator=g).shape
         (2, 6, 2)
     """
     _check_policies([policy])
@@ -649,8 +649,11 @@ def _write_json(path: Path, data: dict) -> None:
     path.write_text(json.dumps(data, indent=2) + "\n")
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """Command line: run the experiment, write metrics, config, timing and figure.
+
+    ``prog`` is the name usage lines and errors start with (``maxconddiv
+    thought-experiment`` when called from the ``maxconddiv`` command).
 
     Files are written to a hidden temporary folder beside ``--out`` and moved in
     place at the end (``metrics.json`` last), so an interrupted run leaves no
@@ -658,7 +661,7 @@ def main(argv: list[str] | None = None) -> int:
     unwritable ``--out``).
     """
     parser = argparse.ArgumentParser(
-        prog="python -m torchrl_maxconddiv.experiments.thought_experiment",
+        prog=prog or "python -m torchrl_maxconddiv.experiments.thought_experiment",
         description="The MaxCondDiv paper's thought experiment (Section 4.1).",
     )
     parser.add_argument("--trials", type=int, default=100, help="trials per policy")
