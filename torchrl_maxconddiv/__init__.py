@@ -1,6 +1,8 @@
 """MaxCondDiv reward-free exploration for TorchRL."""
 
 from torchrl_maxconddiv.functional import ccsd, joint_csd, log_gaussian_kernel
+from torchrl_maxconddiv.intrinsic import IntrinsicRewardTransform
+from torchrl_maxconddiv.knn_rewards import RE3Transform, RISETransform
 from torchrl_maxconddiv.transforms import (
     MaxCondDivPostProc,
     MaxCondDivTransform,
@@ -8,6 +10,9 @@ from torchrl_maxconddiv.transforms import (
 )
 
 __all__ = [
+    "IntrinsicRewardTransform",
+    "RE3Transform",
+    "RISETransform",
     "MaxCondDivPostProc",
     "MaxCondDivTransform",
     "RoundTransform",

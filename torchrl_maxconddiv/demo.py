@@ -1,9 +1,9 @@
 """A short demo: MaxCondDiv intrinsic rewards along a random MountainCar rollout.
 
-Run ``python -m torchrl_maxconddiv.demo`` (or ``maxconddiv-demo``). It builds the
-paper's MountainCar setting (sigma = 0.1, 2 tau = 400, states rounded to two
-decimals; its actions are one-hot and stay as they are), rolls out a uniformly random policy and prints the intrinsic
-reward as the window fills and slides.
+Run ``python -m torchrl_maxconddiv.demo`` (or ``maxconddiv-demo``). It builds
+the paper's MountainCar setting (sigma = 0.1, 2 tau = 400, states rounded to two
+decimals; its actions are one-hot and stay as they are), rolls out a uniformly
+random policy and prints the intrinsic reward as the window fills and slides.
 """
 
 from __future__ import annotations
