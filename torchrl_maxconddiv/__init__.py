@@ -1,6 +1,7 @@
 """MaxCondDiv reward-free exploration for TorchRL."""
 
 from torchrl_maxconddiv.functional import ccsd, joint_csd, log_gaussian_kernel
+from torchrl_maxconddiv.icm import ICMLoss, ICMModule, ICMTransform
 from torchrl_maxconddiv.intrinsic import IntrinsicRewardTransform
 from torchrl_maxconddiv.knn_rewards import RE3Transform, RISETransform
 from torchrl_maxconddiv.transforms import (
@@ -10,6 +11,9 @@ from torchrl_maxconddiv.transforms import (
 )
 
 __all__ = [
+    "ICMLoss",
+    "ICMModule",
+    "ICMTransform",
     "IntrinsicRewardTransform",
     "RE3Transform",
     "RISETransform",
