@@ -2,8 +2,12 @@
 
 from torchrl_maxconddiv.functional import ccsd, joint_csd, log_gaussian_kernel
 from torchrl_maxconddiv.icm import ICMLoss, ICMModule, ICMTransform
-from torchrl_maxconddiv.intrinsic import IntrinsicRewardTransform
+from torchrl_maxconddiv.intrinsic import (
+    IntrinsicRewardAdapter,
+    IntrinsicRewardTransform,
+)
 from torchrl_maxconddiv.knn_rewards import RE3Transform, RISETransform
+from torchrl_maxconddiv.rnd import make_rnd
 from torchrl_maxconddiv.transforms import (
     MaxCondDivPostProc,
     MaxCondDivTransform,
@@ -14,6 +18,7 @@ __all__ = [
     "ICMLoss",
     "ICMModule",
     "ICMTransform",
+    "IntrinsicRewardAdapter",
     "IntrinsicRewardTransform",
     "RE3Transform",
     "RISETransform",
@@ -23,4 +28,5 @@ __all__ = [
     "ccsd",
     "joint_csd",
     "log_gaussian_kernel",
+    "make_rnd",
 ]

@@ -35,7 +35,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 from torchrl.envs.transforms.utils import _get_reset
 
-__all__ = ["IntrinsicRewardTransform"]
+__all__ = ["IntrinsicRewardAdapter", "IntrinsicRewardTransform"]
 
 # (numpy has no bfloat16)
 NUMPY_FLOATS = {torch.float32: np.float32, torch.float64: np.float64}
@@ -376,3 +376,94 @@ class IntrinsicRewardTransform(Transform):
     ) -> Tensor:
         """The rewards ``[..., T]`` of a trajectory batch, from a fresh state."""
         raise NotImplementedError
+
+
+class IntrinsicRewardAdapter(IntrinsicRewardTransform):
+    """Puts a TorchRL reward transform (e.g. ``RNDTransform``) on the contract.
+
+    ``transform`` computes the reward at each step into its own key
+    ``inner_key`` (which must not be ``out_key``); the adapter moves it to
+    ``out_key`` and applies the reward modes, so that the wrapped reward is
+    written, replaced or mixed exactly as the package's own rewards are. The
+    wrapped transform is a submodule: ``train()`` / ``eval()`` and
+    ``state_dict()`` reach it. It must keep no per-env state.
+
+    Args:
+        transform (Transform): reads the next observation from
+            ``next_tensordict`` in its ``_step`` and writes ``inner_key`` there.
+        inner_key (NestedKey): where ``transform`` writes its reward.
+
+    Keyword Args:
+        out_key, reward_key, replace_reward, beta, extrinsic_reward_key,
+            done_key, reset_key: the reward contract, see
+            :class:`IntrinsicRewardTransform`. ``observation_keys`` are the
+            wrapped transform's ``in_keys``.
+
+    Examples:
+        >>> import torch.nn as nn
+        >>> from torchrl.envs import GymEnv, TransformedEnv
+        >>> from torchrl.envs.transforms import RNDTransform
+        >>> target = nn.Sequential(nn.Linear(3, 8), nn.ReLU(), nn.Linear(8, 8))
+        >>> predictor = nn.Sequential(nn.Linear(3, 8), nn.ReLU(), nn.Linear(8, 8))
+        >>> rnd = RNDTransform(target, predictor, out_keys=["rnd_reward"])
+        >>> env = TransformedEnv(
+        ...     GymEnv("Pendulum-v1"),
+        ...     IntrinsicRewardAdapter(rnd, "rnd_reward", replace_reward=True),
+        ... )
+        >>> data = env.rollout(3)
+        >>> bool((data["next", "reward"] == data["next", "intrinsic_reward"]).all())
+        True
+    """
+
+    _name = "IntrinsicRewardAdapter"
+
+    def __init__(
+        self,
+        transform: Transform,
+        inner_key: NestedKey,
+        *,
+        out_key: NestedKey = "intrinsic_reward",
+        reward_key: NestedKey = "reward",
+        replace_reward: bool = False,
+        beta: float | None = None,
+        extrinsic_reward_key: NestedKey = "extrinsic_reward",
+        done_key: NestedKey = "done",
+        reset_key: NestedKey | None = None,
+    ) -> None:
+        if not isinstance(transform, Transform):
+            raise TypeError(
+                "transform must be a torchrl Transform, got "
+                f"{type(transform).__name__}."
+            )
+        inner_key = unravel_key(inner_key)
+        if inner_key == unravel_key(out_key):
+            raise ValueError("inner_key must differ from out_key.")
+        super().__init__(
+            observation_keys=transform.in_keys,
+            out_key=out_key,
+            reward_key=reward_key,
+            replace_reward=replace_reward,
+            beta=beta,
+            extrinsic_reward_key=extrinsic_reward_key,
+            done_key=done_key,
+            reset_key=reset_key,
+        )
+        self.inner = transform
+        self.inner_key = inner_key
+
+    def _intrinsic_step(self, tensordict, next_tensordict) -> Tensor:
+        states = self._features(next_tensordict, "next")
+        self._check_finite(
+            **{f"observation {self.observation_keys} at time t+1": states}
+        )
+        out = self.inner._step(tensordict, next_tensordict)
+        return out.pop(self.inner_key).reshape(next_tensordict.batch_size)
+
+    def _state_batch_shape(self) -> torch.Size | None:
+        return None  # the wrapped transform keeps no per-env state
+
+    def _reset_state(self, reset: Tensor) -> None:
+        pass  # never called: _state_batch_shape is None
+
+    def _intrinsic_trajectory(self, tensordict, next_tensordict) -> Tensor:
+        return self._intrinsic_step(tensordict, next_tensordict)
