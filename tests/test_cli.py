@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from torchrl_maxconddiv.cli import main
-from torchrl_maxconddiv.trainers import RunFolder
+from torchrl_maxconddiv.envs import make_env
+from torchrl_maxconddiv.evaluation import evaluate_episodes
+from torchrl_maxconddiv.trainers import RunFolder, evaluate_run
+from torchrl_maxconddiv.trainers.common import CHECKPOINT_VERSION, load_episodes
 
 # A tiny MountainCar run: 200 frames, 2 envs, a 100-step evaluation.
 TINY = [
@@ -36,6 +41,10 @@ def tiny_run(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("cli") / "run"
     assert main(["train", *TINY, "--out", str(out)]) == 0
     return out
+
+
+def saved_states(folder: Path) -> np.ndarray:
+    return np.concatenate(load_episodes(folder / "evaluation_states.npz"))
 
 
 def one_error_line(capsys) -> str:
@@ -135,6 +144,29 @@ class TestErrors:
         assert main(["evaluate", str(tiny_run), "--eval-steps", "0"]) == 2
         assert "--eval-steps" in one_error_line(capsys)
 
+    def test_checkpoint_of_another_version(self, tiny_run, tmp_path, capsys):
+        """A checkpoint of another layout version: exit 2, one line naming the
+        argument that points at it and the version (not a traceback)."""
+        run = tmp_path / "run"
+        shutil.copytree(tiny_run, run)
+        (run / "metrics.json").unlink()  # an unfinished run, to resume
+        latest = RunFolder(run).latest_checkpoint()
+        state = torch.load(latest, weights_only=False)
+        state["version"] = CHECKPOINT_VERSION + 1
+        torch.save(state, latest)
+        version = f"version {CHECKPOINT_VERSION + 1} checkpoint"
+        assert main(["train", "--out", str(run), "--resume", "--quiet"]) == 2
+        line = one_error_line(capsys)
+        assert "--resume" in line and version in line, line
+        assert main(["evaluate", str(run), "--eval-steps", "5"]) == 2
+        line = one_error_line(capsys)
+        assert "argument RUN" in line and version in line, line
+        argv = ["evaluate", str(tiny_run), "--checkpoint", str(latest)]
+        assert main([*argv, "--eval-steps", "5", "--out", str(tmp_path / "e")]) == 2
+        line = one_error_line(capsys)
+        assert "--checkpoint" in line and version in line, line
+        assert not (run / "metrics.json").exists()
+
 
 class TestTrain:
     def test_tiny_train_writes_the_run_folder(self, tiny_run, capsys):
@@ -147,7 +179,12 @@ class TestTrain:
             assert key in metrics
         assert metrics["frames"] == 200 and metrics["eval_steps"] == 100
         assert (tiny_run / "figures" / "states.png").is_file()
-        assert RunFolder(tiny_run).latest_checkpoint() is not None
+        assert RunFolder(tiny_run).latest_checkpoint().name == "frames_000000000200.pt"
+        states = saved_states(tiny_run)
+        assert states.shape == (101, 2)  # 100 steps of MountainCar: one episode
+        expected = evaluate_episodes("mountaincar", [states])
+        for key in ("visited_cells", "entropy", "flag_rate"):
+            assert metrics[key] == pytest.approx(expected[key], rel=1e-12), key
 
     def test_random_and_default_out(self, tmp_path, monkeypatch, capsys):
         monkeypatch.chdir(tmp_path)
@@ -158,12 +195,24 @@ class TestTrain:
         assert metrics["method"] == "random" and metrics["seed"] == 3
         printed = capsys.readouterr().out
         assert "visited_cells" in printed and "frames/s" in printed
-        # the random baseline has no policy to load: evaluate draws random actions
+        # the random baseline has no policy to load: evaluate draws random actions,
+        # by default on an env seeded seed + 10_000
         assert main(["evaluate", str(out), "--eval-steps", "40"]) == 0
-        again = json.loads(
-            (out / "evaluations/seed10003-steps40/metrics.json").read_text()
-        )
-        assert again["method"] == "random" and again["visited_cells"] >= 1
+        folder = out / "evaluations/seed10003-steps40"
+        again = json.loads((folder / "metrics.json").read_text())
+        assert again["method"] == "random" and again["seed"] == 10003
+        states = saved_states(folder)
+        assert states.shape == (41, 2)  # 40 steps, one episode
+        start = make_env("mountaincar", seed=10003, maxconddiv=False).reset()
+        assert np.array_equal(states[0], start["observation"].numpy())
+        other = make_env("mountaincar", seed=3, maxconddiv=False).reset()
+        assert not np.array_equal(states[0], other["observation"].numpy())
+        assert np.abs(np.diff(states, axis=0)).sum() > 0  # it moved
+        _, episodes = evaluate_run(out, steps=40, seed=10003)  # what it ran
+        assert np.array_equal(states, np.concatenate(episodes).astype(np.float32))
+        expected = evaluate_episodes("mountaincar", [states])
+        assert again["visited_cells"] == expected["visited_cells"]
+        assert again["entropy"] == pytest.approx(expected["entropy"], rel=1e-12)
 
     def test_resume_with_other_options_is_refused(self, tmp_path, capsys):
         out = tmp_path / "run"
@@ -194,8 +243,11 @@ class TestTrain:
         assert main(["train", "--out", str(out), "--resume", "--quiet"]) == 0
         expected = json.loads((ref / "metrics.json").read_text())
         got = json.loads((out / "metrics.json").read_text())
-        assert got["visited_cells"] == expected["visited_cells"]
-        assert got["entropy"] == expected["entropy"]
+        timing = {"train_seconds", "eval_seconds", "frames_per_second"}
+        assert {k: v for k, v in got.items() if k not in timing} == {
+            k: v for k, v in expected.items() if k not in timing
+        }
+        assert np.array_equal(saved_states(out), saved_states(ref))
 
 
 class TestEvaluateAndPlot:
@@ -209,38 +261,44 @@ class TestEvaluateAndPlot:
         assert (out / "states.png").is_file() and (out / "states_kde.png").is_file()
         states = np.load(out / "evaluation_states.npz")["states"]
         assert states.shape == (51, 2)  # 50 steps of MountainCar: one episode
+        _, episodes = evaluate_run(tiny_run, steps=50, seed=5)  # what it ran
+        assert np.array_equal(states, np.concatenate(episodes).astype(np.float32))
+        assert metrics["eval_exploration"] == "random"  # the run's own
+        # the default --out, and the greedy policy: another trajectory
         assert main([*argv, "--exploration", "deterministic"]) == 0
-        assert (tiny_run / "evaluations" / "seed5-steps50" / "metrics.json").is_file()
+        folder = tiny_run / "evaluations" / "seed5-steps50"
+        greedy = json.loads((folder / "metrics.json").read_text())
+        assert greedy["eval_exploration"] == "deterministic" and greedy["seed"] == 5
+        _, episodes = evaluate_run(
+            tiny_run, steps=50, seed=5, exploration="deterministic"
+        )
+        expected = np.concatenate(episodes).astype(np.float32)
+        assert np.array_equal(saved_states(folder), expected)
+        assert not np.array_equal(saved_states(folder), states)
 
     def test_evaluate_a_run_with_only_its_final_policy(self, tiny_run, tmp_path):
-        import shutil
-
         kept = tmp_path / "kept"
         shutil.copytree(tiny_run, kept)
         for path in (kept / "checkpoints").glob("frames_*.pt"):
             path.unlink()  # what scripts/maze.sh and mujoco.sh keep
-        argv = ["evaluate", str(kept), "--eval-steps", "50", "--seed", "5"]
-        assert main([*argv, "--out", str(tmp_path / "eval")]) == 0
-        full = tmp_path / "full"
-        assert (
-            main(
-                [
-                    "evaluate",
-                    str(tiny_run),
-                    "--eval-steps",
-                    "50",
-                    "--seed",
-                    "5",
-                    "--out",
-                    str(full),
-                ]
-            )
-            == 0
-        )
-        one = json.loads((tmp_path / "eval" / "metrics.json").read_text())
-        two = json.loads((full / "metrics.json").read_text())
-        assert "policy_frames_" in one["checkpoint"]
-        assert one["visited_cells"] == two["visited_cells"]  # the same policy
+        # greedy, so that every action is the loaded Q-network's
+        options = [
+            "--eval-steps",
+            "50",
+            "--seed",
+            "5",
+            "--exploration",
+            "deterministic",
+        ]
+        one, two = tmp_path / "one", tmp_path / "two"
+        assert main(["evaluate", str(kept), *options, "--out", str(one)]) == 0
+        assert main(["evaluate", str(tiny_run), *options, "--out", str(two)]) == 0
+        checkpoint = json.loads((one / "metrics.json").read_text())["checkpoint"]
+        assert Path(checkpoint).name == "policy_frames_000000000200.pt"
+        checkpoint = json.loads((two / "metrics.json").read_text())["checkpoint"]
+        assert Path(checkpoint).name == "frames_000000000200.pt"
+        # the same policy: the same trajectory
+        assert np.array_equal(saved_states(one), saved_states(two))
 
     def test_plot_one_and_two_runs(self, tiny_run, tmp_path, capsys):
         assert main(["plot", str(tiny_run), "--out", str(tmp_path)]) == 0
@@ -255,4 +313,7 @@ def test_thought_experiment_is_delegated(tmp_path, capsys):
     out = tmp_path / "te"
     argv = ["thought-experiment", "--trials", "2", "--steps", "5", "--out", str(out)]
     assert main([*argv, "--policies", "random"]) == 0
-    assert (out / "metrics.json").is_file()
+    config = json.loads((out / "config.json").read_text())
+    assert (config["policies"], config["trials"], config["steps"]) == (["random"], 2, 5)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert list(metrics) == ["random"] and metrics["random"]["final_distance_mean"] > 0

@@ -2,15 +2,24 @@
 
 from __future__ import annotations
 
+import functools
 import io
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from reference import window_rewards
+from torchrl.envs import RewardSum
 
+import torchrl_maxconddiv.evaluation as evaluation
+import torchrl_maxconddiv.trainers.common as common
 from torchrl_maxconddiv.envs import make_env
+from torchrl_maxconddiv.evaluation import evaluate_episodes
 from torchrl_maxconddiv.trainers import (
     ConfigError,
     DQNConfig,
@@ -25,10 +34,13 @@ from torchrl_maxconddiv.trainers import (
     train,
 )
 from torchrl_maxconddiv.trainers.common import (
+    CHECKPOINT_VERSION,
     EVAL_STATES,
+    CheckpointVersionError,
     Progress,
     ResumableEnv,
     checkpoint_due,
+    evaluate_policy,
     load_checkpoint,
     load_episodes,
     make_train_env,
@@ -79,6 +91,62 @@ def tiny_random(**kw) -> RandomConfig:
     return RandomConfig(**options)
 
 
+def tiny_maze_dqn() -> DQNConfig:
+    # a checkpoint before the first gradient step (100) and one after (200)
+    return tiny_dqn(
+        env="maze", frames=200, checkpoint_every=100, checkpoint_eval_steps=0
+    )
+
+
+# The tiny runs that several tests read, trained once per module. Tests only
+# read these folders; a test that changes a run works on a copy.
+def _trained(tmp_path_factory, name: str, config) -> tuple[Path, dict]:
+    path = tmp_path_factory.mktemp(name) / "run"
+    return path, train(config, path)
+
+
+@pytest.fixture(scope="module")
+def dqn_run(tmp_path_factory) -> tuple[Path, dict]:
+    """``tiny_dqn()``, trained: its folder and final metrics."""
+    return _trained(tmp_path_factory, "dqn", tiny_dqn())
+
+
+@pytest.fixture(scope="module")
+def ppo_run(tmp_path_factory) -> tuple[Path, dict]:
+    """``tiny_ppo()``, trained."""
+    return _trained(tmp_path_factory, "ppo", tiny_ppo())
+
+
+@pytest.fixture(scope="module")
+def random_run(tmp_path_factory) -> tuple[Path, dict]:
+    """``tiny_random()``, run."""
+    return _trained(tmp_path_factory, "random", tiny_random())
+
+
+@pytest.fixture(scope="module")
+def maze_dqn_run(tmp_path_factory) -> tuple[Path, dict]:
+    """``tiny_maze_dqn()``, trained."""
+    return _trained(tmp_path_factory, "maze", tiny_maze_dqn())
+
+
+@pytest.fixture
+def rollouts(monkeypatch) -> list:
+    """Every rollout the evaluations run, as TorchRL returns it (actions included)."""
+    seen, original = [], evaluation.episodes_from_rollout
+
+    def spy(rollout, key="observation"):
+        seen.append(rollout)
+        return original(rollout, key)
+
+    monkeypatch.setattr(evaluation, "episodes_from_rollout", spy)
+    return seen
+
+
+def copy_run(path: Path, to: Path) -> Path:
+    shutil.copytree(path, to)
+    return to
+
+
 EXPECTED_FILES = ("config.json", "metrics.json")
 
 
@@ -91,36 +159,36 @@ def assert_finished_run(path: Path, config) -> dict:
     assert sum(len(e) - 1 for e in episodes) == config.eval_steps
     assert (path / "figures" / "learning_curves.png").stat().st_size > 0
     assert list((path / "logs" / "run" / "scalars").glob("**/*.csv"))
-    assert RunFolder(path).latest_checkpoint() is not None
+    # the last checkpoint is the one at the end of training
+    assert RunFolder(path).latest_checkpoint().name == f"frames_{config.frames:012d}.pt"
     saved = json.loads((path / "config.json").read_text())
     assert config_from_dict(saved) == config
     metrics = json.loads((path / "metrics.json").read_text())
-    for key in ("visited_cells", "visited_pct", "entropy", "n_cells", "frames"):
-        assert key in metrics
     assert metrics["frames"] == config.frames
-    assert 0 < metrics["visited_cells"] <= metrics["n_cells"]
+    # metrics.json holds the metrics of the saved evaluation states
+    expected = evaluate_episodes(config.env, episodes)
+    for key in ("visited_cells", "visited_pct", "entropy", "n_cells"):
+        assert metrics[key] == pytest.approx(expected[key], rel=1e-12), key
     return metrics
 
 
 class TestEndToEnd:
-    def test_dqn(self, tmp_path):
-        config = tiny_dqn()
-        metrics = train(config, tmp_path / "run")
-        assert_finished_run(tmp_path / "run", config)
+    def test_dqn(self, dqn_run):
+        path, metrics = dqn_run
+        assert_finished_run(path, tiny_dqn())
         assert metrics["algorithm"] == "dqn" and "flag_rate" in metrics
-        scalars = read_scalars(RunFolder(tmp_path / "run"))
+        scalars = read_scalars(RunFolder(path))
         steps, values = scalars["train/intrinsic_reward"]
         assert steps.tolist() == list(range(100, 601, 100))
         assert np.isfinite(values).all() and (values > 0).all()
         assert "train/loss" in scalars and "checkpoint/visited_cells" in scalars
         assert "episode/intrinsic_return" not in scalars  # 300 of 500 steps
 
-    def test_ppo(self, tmp_path):
-        config = tiny_ppo()
-        metrics = train(config, tmp_path / "run")
-        assert_finished_run(tmp_path / "run", config)
+    def test_ppo(self, ppo_run):
+        path, metrics = ppo_run
+        assert_finished_run(path, tiny_ppo())
         assert {"forward", "backward"} <= metrics.keys()
-        scalars = read_scalars(RunFolder(tmp_path / "run"))
+        scalars = read_scalars(RunFolder(path))
         for key in ("loss_objective", "loss_critic", "loss_entropy", "kl_approx"):
             assert f"train/{key}" in scalars
         extrinsic = scalars["train/extrinsic_reward"][1]
@@ -144,32 +212,369 @@ class TestEndToEnd:
         with pytest.raises(ConfigError, match="normalize_advantage"):
             train(tiny_ppo(normalize_advantage="yes"), tmp_path / "bad")
 
-    def test_random(self, tmp_path):
-        config = tiny_random()
-        metrics = train(config, tmp_path / "run")
-        assert_finished_run(tmp_path / "run", config)
+    def test_random(self, random_run):
+        path, metrics = random_run
+        assert_finished_run(path, tiny_random())
         assert metrics["method"] == "random" and "coverage" in metrics
 
-    def test_evaluate_run_again(self, tmp_path):
-        config = tiny_dqn(frames=200, checkpoint_eval_steps=0)
-        first = train(config, tmp_path / "run")
-        again, episodes = evaluate_run(tmp_path / "run")
-        assert again["visited_cells"] == first["visited_cells"]  # same seed
-        greedy, _ = evaluate_run(
-            tmp_path / "run", steps=30, exploration="deterministic"
+
+class TestEvaluateAgain:
+    def test_evaluate_run_again(self, maze_dqn_run):
+        """The run's seed and policy again: the final evaluation's states, exactly."""
+        path, first = maze_dqn_run
+        config = tiny_maze_dqn()
+        again, episodes = evaluate_run(path)
+        saved = load_episodes(path / EVAL_STATES)
+        assert len(episodes) == len(saved) == 1  # 60 steps; maze episodes last 1000
+        assert np.array_equal(np.asarray(episodes[0], dtype=np.float32), saved[0])
+        assert len(saved[0]) == config.eval_steps + 1
+        assert {k: float(v) for k, v in again.items()} == {
+            k: float(first[k]) for k in again
+        }
+
+    def test_load_policy_loads_the_checkpoint(self, maze_dqn_run):
+        """The latest checkpoint's weights by default, a given snapshot's otherwise."""
+        path, _ = maze_dqn_run
+        folder = RunFolder(path)
+        _, policy = load_policy(path)
+        latest = load_checkpoint(folder.latest_checkpoint())["policy"]
+        assert_equal_nested(dict(policy.state_dict()), dict(latest), "policy")
+        early_path = folder.checkpoints / "policy_frames_000000000100.pt"
+        _, early = load_policy(path, early_path)
+        snapshot = torch.load(early_path, weights_only=False)["policy"]
+        assert_equal_nested(dict(early.state_dict()), dict(snapshot), "early")
+        weight = "module.0.module.0.module.0.weight"  # the Q-network's first layer
+        assert not torch.equal(latest[weight], snapshot[weight])  # it trained
+
+    def test_deterministic_dqn_evaluation_is_greedy(self, maze_dqn_run, rollouts):
+        """``deterministic``: the argmax of the loaded Q-network, so from the maze's
+        fixed start one trajectory whatever the seed; ``random``: epsilon-greedy
+        (epsilon ~0.98 after 200 frames), so the seed changes the trajectory."""
+        path, _ = maze_dqn_run
+        _, policy = load_policy(path)
+        q_net = policy[0].module[0].module  # QValueActor -> TensorDictModule -> MLP
+        states = {}
+        for exploration in ("deterministic", "random"):
+            for seed in (1, 2):
+                _, episodes = evaluate_run(
+                    path, steps=40, seed=seed, exploration=exploration
+                )
+                states[exploration, seed] = np.concatenate(episodes)
+        assert len(rollouts) == 4
+        for rollout, exploration in zip(
+            rollouts, ["deterministic"] * 2 + ["random"] * 2, strict=True
+        ):
+            with torch.no_grad():
+                q = q_net(rollout["observation_norm"])
+            greedy = rollout["action"].argmax(-1) == q.argmax(-1)
+            if exploration == "deterministic":
+                assert greedy.all()
+            else:
+                assert greedy.float().mean() < 0.6  # 1 - 0.98 * 3 / 4 expected
+        assert states["deterministic", 1].shape == (41, 2)
+        assert np.array_equal(states["deterministic", 1], states["deterministic", 2])
+        assert not np.array_equal(states["random", 1], states["random", 2])
+
+    def test_deterministic_ppo_evaluation_is_the_mode(self, ppo_run, rollouts):
+        """``deterministic``: the TanhNormal's deterministic action, tanh(loc) of the
+        loaded actor's output mapped onto the action box; ``random`` samples."""
+        path, _ = ppo_run
+        _, policy = load_policy(path)
+        actor_net = policy.module[0].module[0]  # observation -> (loc, raw scale)
+        box = make_env("hopper", maxconddiv=False).action_spec.space
+        for exploration in ("deterministic", "random"):
+            evaluate_run(path, steps=20, exploration=exploration)
+        assert len(rollouts) == 2
+        modes = []
+        for rollout in rollouts:
+            with torch.no_grad():
+                loc = actor_net(rollout["observation"])[..., :3]
+            modes.append(box.low + (box.high - box.low) * (torch.tanh(loc) + 1) / 2)
+        torch.testing.assert_close(rollouts[0]["action"], modes[0])
+        assert (rollouts[1]["action"] - modes[1]).abs().max() > 0.05
+
+
+# ------------------------------------------------------------ episode metrics
+# Short episodes, so that training sees several end: the gymnasium time limit,
+# and for Hopper also the fall (variable lengths).
+SHORT_EPISODES = {
+    "mountaincar": {"max_episode_steps": 30},
+    "hopper": {"max_episode_steps": 25, "terminate_when_unhealthy": True},
+}
+
+
+def short_dqn() -> DQNConfig:
+    return DQNConfig(
+        env="mountaincar",
+        frames=240,
+        num_envs=2,
+        frames_per_batch=40,
+        init_random_frames=80,
+        updates_per_batch=2,
+        batch_size=16,
+        hidden=(8,),
+        tau=6,
+        sigma=0.3,
+        checkpoint_every=10**6,
+        eval_steps=20,
+        checkpoint_eval_steps=0,
+        progress_every=0,
+    )
+
+
+def short_ppo() -> PPOConfig:
+    return PPOConfig(
+        env="hopper",
+        frames=160,
+        num_envs=2,
+        traj_length=20,
+        minibatch_size=20,
+        num_epochs=1,
+        hidden=8,
+        tau=5,
+        sigma=1.5,
+        checkpoint_every=10**6,
+        eval_steps=20,
+        checkpoint_eval_steps=0,
+        progress_every=0,
+    )
+
+
+def torchrl_next_seed(seed: int) -> int:
+    """The seed a batched env's ``set_seed`` hands the next sub-env (TorchRL's
+    ``seed_generator``, written out)."""
+    bytes_ = np.random.default_rng(seed).bytes(8)
+    return int.from_bytes(bytes_, "big") % (2**32 - 1)
+
+
+def sub_env_seeds(seed: int, n: int) -> list[int]:
+    seeds = [seed]
+    while len(seeds) < n:
+        seeds.append(torchrl_next_seed(seeds[-1]))
+    return seeds
+
+
+def replay(config, seed: int, actions: torch.Tensor, **env_kwargs) -> dict:
+    """A lone ``make_env`` (no rounding, no MaxCondDiv) seeded ``seed``, stepped with
+    ``actions`` (rounded to two decimals when continuous, as the run's env rounds
+    them), reset after each episode end: its observations, rewards and dones."""
+    env = make_env(
+        config.env, seed=seed, rounding=False, maxconddiv=False, **env_kwargs
+    )
+    out = {"observation": [], "next_observation": [], "reward": [], "done": []}
+    td = env.reset()
+    for action in actions:
+        if action.is_floating_point():
+            action = torch.round(action, decimals=2)
+        out["observation"].append(td["observation"])
+        td["action"] = action
+        td = env.step(td)
+        out["next_observation"].append(td["next", "observation"])
+        out["reward"].append(td["next", "reward"].item())
+        out["done"].append(td["next", "done"].item())
+        td = env.reset() if out["done"][-1] else td["next"].clone()
+    env.close()
+    return {
+        "observation": torch.stack(out["observation"]),
+        "next_observation": torch.stack(out["next_observation"]),
+        "reward": np.array(out["reward"]),
+        "done": np.array(out["done"]),
+    }
+
+
+@pytest.fixture(scope="module", params=["dqn", "ppo"])
+def short_episode_run(request, tmp_path_factory) -> dict:
+    """A run on short episodes, with every batch its trainer logged, and per
+    sub-env: its transitions, the reference reward and the env's own reward."""
+    config = short_dqn() if request.param == "dqn" else short_ppo()
+    path = tmp_path_factory.mktemp(f"short-{request.param}") / "run"
+    batches, log_batch = [], common.TrainStats.log_batch
+
+    def spy(self, logger, batch, frames, extra=None):
+        batches.append(batch.clone())
+        return log_batch(self, logger, batch, frames, extra)
+
+    short = SHORT_EPISODES[config.env]
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(common, "make_env", functools.partial(make_env, **short))
+        patch.setattr(common.TrainStats, "log_batch", spy)
+        train(config, path)
+    sigma, tau = config.ccsd()
+    envs = []
+    for i, seed in enumerate(sub_env_seeds(config.seed, config.num_envs)):
+
+        def cat(key, i=i):
+            return torch.cat([b[key][i] for b in batches])
+
+        action = cat("action")
+        window_action = (
+            torch.round(action, decimals=2) if config.env == "hopper" else action
         )
-        assert sum(len(e) for e in episodes) >= config.eval_steps
-        assert greedy["visited_cells"] >= 1
-        _, policy = load_policy(tmp_path / "run")
-        assert policy is not None
+        done = cat(("next", "done")).squeeze(-1).numpy()
+        lone = replay(config, seed, action, **short)
+        envs.append(
+            {
+                "observation": cat("observation"),
+                "next_observation": cat(("next", "observation")),
+                "done": done,
+                "intrinsic": cat(("next", "intrinsic_reward")).squeeze(-1).numpy(),
+                "extrinsic": cat(("next", "extrinsic_reward")).squeeze(-1).numpy(),
+                "lone": lone,
+                "reference": window_rewards(
+                    cat("observation").numpy(),
+                    window_action.numpy(),
+                    cat(("next", "observation")).numpy(),
+                    done,
+                    tau,
+                    sigma,
+                ),
+            }
+        )
+    return {
+        "config": config,
+        "path": path,
+        "batches": batches,
+        "envs": envs,
+        "scalars": read_scalars(RunFolder(path)),
+    }
+
+
+class TestEpisodes:
+    """Training on short episodes: the per-step rewards and the ``episode/*``
+    metrics against the reference reward and the env's own reward."""
+
+    def test_sub_envs_replay_on_lone_envs(self, short_episode_run):
+        """Each sub-env's transitions are a lone env's (seeded as documented in
+        ``RunConfig.seed``) after the two-decimal rounding; its episodes end."""
+        for env in short_episode_run["envs"]:
+            lone = env["lone"]
+            assert torch.equal(
+                env["observation"], torch.round(lone["observation"], decimals=2)
+            )
+            assert torch.equal(
+                env["next_observation"],
+                torch.round(lone["next_observation"], decimals=2),
+            )
+            assert env["done"].tolist() == lone["done"].tolist()
+            assert env["done"].sum() >= 3  # several episodes end in training
+
+    def test_rewards_match_the_reference(self, short_episode_run):
+        """Per step: the intrinsic reward is the reference's (window emptied at
+        each episode end), the extrinsic one the env's own; per batch, the logged
+        ``train/*_reward`` means are theirs."""
+        run = short_episode_run
+        for env in run["envs"]:
+            np.testing.assert_allclose(
+                env["intrinsic"], env["reference"], rtol=1e-5, atol=1e-7
+            )
+            np.testing.assert_array_equal(env["extrinsic"], env["lone"]["reward"])
+            assert np.abs(env["reference"]).mean() > 0.005  # not a zero reward
+        config, scalars = run["config"], run["scalars"]
+        per_batch = config.frames_per_batch // config.num_envs
+        frames = [config.frames_per_batch * (b + 1) for b in range(len(run["batches"]))]
+        for name, key in (
+            ("intrinsic_reward", "reference"),
+            ("extrinsic_reward", None),
+        ):
+            steps, values = scalars[f"train/{name}"]
+            rows = [e[key] if key else e["lone"]["reward"] for e in run["envs"]]
+            expected = [
+                np.mean([r[b * per_batch : (b + 1) * per_batch] for r in rows])
+                for b in range(len(frames))
+            ]
+            assert steps.tolist() == frames
+            np.testing.assert_allclose(values, expected, rtol=1e-5, atol=1e-7)
+
+    def test_episode_metrics_match_the_reference(self, short_episode_run):
+        """``episode/intrinsic_return``, ``episode/extrinsic_return`` and
+        ``episode/length``: at each batch where episodes ended, the means over
+        those episodes of the reference reward's sum, the env's reward's sum and
+        the length, from each sub-env's own transitions."""
+        run = short_episode_run
+        config, scalars = run["config"], run["scalars"]
+        per_batch = config.frames_per_batch // config.num_envs
+        ended: dict[int, list] = {}  # batch -> (intrinsic, extrinsic, length)
+        for env in run["envs"]:
+            start = 0
+            for t in np.flatnonzero(env["done"]):
+                episode = slice(start, t + 1)
+                ended.setdefault(t // per_batch, []).append(
+                    (
+                        env["reference"][episode].sum(),
+                        env["lone"]["reward"][episode].sum(),
+                        t + 1 - start,
+                    )
+                )
+                start = t + 1
+        batches = sorted(ended)
+        expected = np.array([np.mean(ended[b], axis=0) for b in batches])
+        steps = [config.frames_per_batch * (b + 1) for b in batches]
+        sums = np.concatenate([np.array(ended[b])[:, 0] for b in batches])
+        assert np.abs(sums).min() > 0.05  # every episode earned some reward
+        for k, name in enumerate(("intrinsic_return", "extrinsic_return", "length")):
+            logged_steps, values = scalars[f"episode/{name}"]
+            assert logged_steps.tolist() == steps, name
+            np.testing.assert_allclose(values, expected[:, k], rtol=1e-5, err_msg=name)
+        lengths = np.concatenate([np.array(ended[b])[:, 2] for b in batches])
+        if config.env == "hopper":  # falls and time limits: lengths differ
+            assert len(set(lengths.tolist())) > 2 and lengths.max() == 25
+        else:
+            assert set(lengths.tolist()) == {30}
+
+    @settings(max_examples=6, deadline=None)
+    @given(
+        seed=st.integers(0, 1000),
+        tau=st.integers(1, 6),
+        sigma=st.floats(0.5, 3.0),
+        limit=st.integers(4, 12),
+    )
+    def test_reward_sum_on_the_intrinsic_reward(self, seed, tau, sigma, limit):
+        """The README's advice: with two reward entries ``env.reward_key`` raises,
+        and ``RewardSum(in_keys=["reward"])`` sums the intrinsic reward (which
+        ``replace_reward=True`` puts in ``"reward"``), restarting at each episode."""
+        env = make_env(
+            "hopper", seed=seed, tau=tau, sigma=sigma, max_episode_steps=limit
+        )
+        env.append_transform(RewardSum(in_keys=["reward"]))
+        with pytest.raises(KeyError, match="more than one key"):
+            env.reward_key  # noqa: B018
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            rollout = env.rollout(2 * limit + 3, break_when_any_done=False)
+        env.close()
+        done = rollout["next", "done"].squeeze(-1).numpy()
+        reward = window_rewards(
+            rollout["observation"].numpy(),
+            torch.round(rollout["action"], decimals=2).numpy(),  # as the env's
+            rollout["next", "observation"].numpy(),
+            done,
+            tau,
+            sigma,
+        )
+        expected, total = [], 0.0
+        for r, d in zip(reward, done, strict=True):
+            total += r
+            expected.append(total)
+            total = 0.0 if d else total
+        got = rollout["next", "episode_reward"].squeeze(-1).numpy()
+        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
+        assert done.sum() == 2 and np.abs(np.array(expected)[done]).min() > 0.01
 
 
 def run_killed_and_resumed(config, path: Path, kill_after: int) -> None:
-    """Runs ``config`` as if killed after ``kill_after`` batches, then resumes it."""
+    """Runs ``config`` as if killed after ``kill_after`` batches, then resumes it.
+
+    A killed run is not finished, a new run refuses its folder, and a finished
+    run refuses to resume."""
     assert train(config, path, stop_after_batches=kill_after) is None
     folder = RunFolder(path)
     assert not folder.is_finished() and not (path / "metrics.json").exists()
+    with pytest.raises(FileExistsError, match="holds an unfinished run"):
+        train(config, path)  # a new run there would overwrite it
     train(config, path, resume=True)
+    assert folder.is_finished()
+    with pytest.raises(FileExistsError, match="holds a finished run"):
+        train(config, path, resume=True)
 
 
 def assert_equal_nested(a, b, where: str) -> None:
@@ -211,27 +616,21 @@ def assert_same_runs(a: Path, b: Path, param_keys: tuple[str, ...]) -> None:
 class TestResume:
     """A killed run, resumed, ends exactly as the uninterrupted run of its seed."""
 
-    def test_dqn_resume_is_identical(self, tmp_path):
-        config = tiny_dqn()
-        train(config, tmp_path / "whole")
+    def test_dqn_resume_is_identical(self, dqn_run, tmp_path):
         # killed after 4 batches (400 frames): the last checkpoint is at 300,
         # so the 400th frame's logged rows are cut and logged again.
-        run_killed_and_resumed(config, tmp_path / "resumed", kill_after=4)
+        run_killed_and_resumed(tiny_dqn(), tmp_path / "resumed", kill_after=4)
         assert_same_runs(
-            tmp_path / "whole", tmp_path / "resumed", ("policy", "loss", "optimizer")
+            dqn_run[0], tmp_path / "resumed", ("policy", "loss", "optimizer")
         )
 
-    def test_ppo_resume_is_identical(self, tmp_path):
-        config = tiny_ppo()
-        train(config, tmp_path / "whole")
-        run_killed_and_resumed(config, tmp_path / "resumed", kill_after=2)
-        assert_same_runs(tmp_path / "whole", tmp_path / "resumed", ("policy", "value"))
+    def test_ppo_resume_is_identical(self, ppo_run, tmp_path):
+        run_killed_and_resumed(tiny_ppo(), tmp_path / "resumed", kill_after=2)
+        assert_same_runs(ppo_run[0], tmp_path / "resumed", ("policy", "value"))
 
-    def test_random_resume_is_identical(self, tmp_path):
-        config = tiny_random()
-        train(config, tmp_path / "whole")
-        run_killed_and_resumed(config, tmp_path / "resumed", kill_after=4)
-        assert_same_runs(tmp_path / "whole", tmp_path / "resumed", ())
+    def test_random_resume_is_identical(self, random_run, tmp_path):
+        run_killed_and_resumed(tiny_random(), tmp_path / "resumed", kill_after=4)
+        assert_same_runs(random_run[0], tmp_path / "resumed", ())
 
     def test_resume_twice(self, tmp_path):
         config = tiny_dqn(checkpoint_every=200, checkpoint_eval_steps=0)
@@ -252,11 +651,21 @@ class TestResume:
         assert_same_runs(tmp_path / "whole", tmp_path / "resumed", ("policy", "value"))
 
 
+def with_version(checkpoint: Path, version: int | None) -> None:
+    """Rewrites ``checkpoint`` as a checkpoint of another layout version."""
+    state = torch.load(checkpoint, weights_only=False)
+    if version is None:
+        del state["version"]
+    else:
+        state["version"] = version
+    torch.save(state, checkpoint)
+
+
 class TestCheckpoints:
-    def test_checkpoint_holds_the_window_state(self, tmp_path):
-        config = tiny_dqn(checkpoint_every=300)
-        assert train(config, tmp_path / "run", stop_after_batches=4) is None
-        state = load_checkpoint(RunFolder(tmp_path / "run").latest_checkpoint())
+    def test_checkpoint_holds_the_window_state(self, dqn_run):
+        config = tiny_dqn()  # checkpoints at 300, 500 and 600: 500 is kept
+        path = RunFolder(dqn_run[0]).checkpoints / "frames_000000000500.pt"
+        state = load_checkpoint(path)
         env_state = state["collector"]["collector"]["env_state_dict"]
         windows = {k: v for k, v in env_state.items() if k.endswith("._window")}
         lengths = {k: v for k, v in env_state.items() if k.endswith("._window_len")}
@@ -266,34 +675,38 @@ class TestCheckpoints:
         sigma, tau = config.ccsd()
         # [num_envs, d, 2 tau] with d = s (2) + a (3, one-hot) + s' (2)
         assert window.shape == (2, 7, 2 * tau)
-        assert length.tolist() == [150, 150]  # 150 steps each, no episode end yet
+        assert length.tolist() == [250, 250]  # 250 steps each, no episode end yet
         # the rest of the state: networks, buffer, RNGs, the carried tensordict
         for key in ("policy", "loss", "optimizer", "buffer", "rng", "logger", "stats"):
             assert key in state
-        assert state["frames"] == 300 and state["batches"] == 3
+        assert state["frames"] == 500 and state["batches"] == 5
         assert len(state["collector"]["sub_envs"]) == 2
         assert state["collector"]["carrier"]["observation"].shape == (2, 2)
 
-    def test_killed_run_is_not_finished(self, tmp_path):
-        config = tiny_dqn()
-        path = tmp_path / "run"
-        assert train(config, path, stop_after_batches=4) is None
-        folder = RunFolder(path)
-        assert not folder.is_finished()
-        assert not (path / "metrics.json").exists()
-        with pytest.raises(FileExistsError, match="unfinished"):
-            train(config, path)  # a new run there would overwrite it
-        train(config, path, resume=True)
-        assert folder.is_finished()
-        with pytest.raises(FileExistsError, match="finished"):
-            train(config, path, resume=True)
-
     def test_resume_needs_a_checkpoint(self, tmp_path):
-        with pytest.raises(FileNotFoundError):
+        with pytest.raises(FileNotFoundError, match="nothing to resume"):
             train(tiny_dqn(), tmp_path / "nothing", resume=True)
         (tmp_path / "empty").mkdir()
         with pytest.raises(FileNotFoundError, match="no checkpoint"):
             train(tiny_dqn(), tmp_path / "empty", resume=True)
+
+    @pytest.mark.parametrize("version", [CHECKPOINT_VERSION + 1, 0, None])
+    def test_checkpoint_of_another_version_is_refused(self, dqn_run, tmp_path, version):
+        """Resuming, or loading the policy of, a checkpoint of another layout."""
+        path = copy_run(dqn_run[0], tmp_path / "run")
+        (path / "metrics.json").unlink()  # an unfinished run
+        latest = RunFolder(path).latest_checkpoint()
+        with_version(latest, version)
+        message = (
+            f"{latest} is a version {version} checkpoint; this package reads "
+            f"version {CHECKPOINT_VERSION}"
+        )
+        with pytest.raises(CheckpointVersionError, match=message):
+            train(tiny_dqn(), path, resume=True)
+        with pytest.raises(CheckpointVersionError, match=message):
+            load_policy(path)
+        assert not (path / "metrics.json").exists()
+        assert issubclass(CheckpointVersionError, RuntimeError)  # as before
 
     def test_only_the_last_two_full_checkpoints_are_kept(self, tmp_path):
         config = tiny_dqn(checkpoint_every=100, checkpoint_eval_steps=0)
@@ -335,6 +748,41 @@ class TestEnv:
             )
             td, ref = td["next"].clone(), ref["next"].clone()
         env.close()
+
+    def test_sub_env_and_evaluation_seeds(self):
+        """Sub-env 0 is seeded ``seed``, sub-env ``i + 1`` with TorchRL's next seed
+        of sub-env ``i``'s (NOT ``seed + i``); the evaluation env ``seed + 10_000``.
+        Unrounded MountainCar: the start position is the seed's draw."""
+        config = tiny_dqn(num_envs=3, seed=5, rounding=False)
+        seeds = sub_env_seeds(5, 3)
+        assert seeds[0] == 5 and seeds[1] not in (5, 6)
+        env = make_train_env(config)
+        lone = [
+            make_env("mountaincar", seed=s, rounding=False, maxconddiv=False)
+            for s in seeds
+        ]
+        td, refs = env.reset(), [e.reset() for e in lone]
+        starts = td["observation"].clone()
+        got, expected = [starts], [torch.stack([r["observation"] for r in refs])]
+        for action in (2, 2, 0, 1, 2):
+            one_hot = torch.nn.functional.one_hot(torch.tensor(action), 3)
+            td["action"] = one_hot.expand(3, 3).clone()
+            td = env.step(td)["next"].clone()
+            refs = [
+                e.step(r.set("action", one_hot))["next"].clone()
+                for e, r in zip(lone, refs, strict=True)
+            ]
+            got.append(td["observation"])
+            expected.append(torch.stack([r["observation"] for r in refs]))
+        env.close()
+        assert torch.equal(torch.stack(got), torch.stack(expected))
+        assert len(set(starts[:, 0].tolist())) == 3  # three different draws
+        _, episodes = evaluate_policy(config, None, 4)
+        evaluation_start = make_env(
+            "mountaincar", seed=5 + 10_000, rounding=False, maxconddiv=False
+        ).reset()["observation"]
+        assert np.array_equal(episodes[0][0], evaluation_start.numpy())
+        assert evaluation_start[0].item() not in starts[:, 0].tolist()
 
     @pytest.mark.parametrize("name", ["maze", "mountaincar", "hopper", "ant"])
     def test_exact_state_round_trip(self, name):
@@ -408,7 +856,14 @@ class TestTabularQ:
         assert_finished_run(tmp_path / "run", config)
         _, policy = load_policy(tmp_path / "run")
         weight = policy[0].module[0].module[1].weight  # QValueActor -> Sequential
-        assert weight.shape == (4, 400) and weight.abs().sum() > 0
+        assert weight.shape == (4, 400)
+        # The table starts at zero and a TD step moves only the Q-value of the
+        # sampled (cell, action): the trained cells are cells of the training
+        # data (row * 20 + col, TrainStats' flat index too), and there are some.
+        trained = set(torch.nonzero(weight.abs().sum(0)).flatten().tolist())
+        state = load_checkpoint(RunFolder(tmp_path / "run").latest_checkpoint())
+        seen = set(np.flatnonzero(state["stats"]["visited"]).tolist())
+        assert len(trained) > 3 and trained <= seen
         visited = set(map(tuple, load_episodes(tmp_path / "run" / EVAL_STATES)[0]))
         assert metrics["visited_free_cells"] == len(visited)
 
@@ -487,14 +942,13 @@ def test_progress_prints_plain_lines_without_tqdm(monkeypatch):
     assert lines[-1].startswith("frames       300/300")
 
 
-def test_resume_after_training_only_evaluates(tmp_path):
+def test_resume_after_training_only_evaluates(dqn_run, tmp_path):
     """Killed during the final evaluation: resuming redoes only the evaluation."""
-    config = tiny_dqn(frames=300, checkpoint_eval_steps=0)
-    path = tmp_path / "run"
-    first = train(config, path)
+    path = copy_run(dqn_run[0], tmp_path / "run")
+    first = dqn_run[1]
     (path / "metrics.json").unlink()  # as if killed before it was written
     rows = (path / "logs/run/scalars/train/intrinsic_reward.csv").read_text()
-    again = train(config, path, resume=True)
+    again = train(tiny_dqn(), path, resume=True)
     timing = {"train_seconds", "eval_seconds", "frames_per_second"}
     assert {k: v for k, v in again.items() if k not in timing} == {
         k: v for k, v in first.items() if k not in timing

@@ -36,7 +36,11 @@ from torchrl_maxconddiv.trainers import (
     evaluate_run,
     train,
 )
-from torchrl_maxconddiv.trainers.common import LOGGERS, write_json
+from torchrl_maxconddiv.trainers.common import (
+    LOGGERS,
+    CheckpointVersionError,
+    write_json,
+)
 
 __all__ = ["main"]
 
@@ -386,6 +390,8 @@ def _train(args: argparse.Namespace) -> int:
         _fail("train", f"argument --out: {exc}")
     try:
         metrics = train(config, out, resume=args.resume)
+    except CheckpointVersionError as exc:  # raised before any training
+        _fail("train", f"argument --resume: {exc}")
     except KeyboardInterrupt:
         print(
             f"{PROG} train: interrupted; continue with: {PROG} train --out {out} "
@@ -476,13 +482,17 @@ def _evaluate(args: argparse.Namespace) -> int:
         RunFolder(out).check_writable()
     except OSError as exc:
         _fail("evaluate", f"argument --out: {exc}")
-    metrics, episodes = evaluate_run(
-        folder.path,
-        checkpoint=args.checkpoint,
-        steps=steps,
-        seed=seed,
-        exploration=args.exploration,
-    )
+    try:
+        metrics, episodes = evaluate_run(
+            folder.path,
+            checkpoint=args.checkpoint,
+            steps=steps,
+            seed=seed,
+            exploration=args.exploration,
+        )
+    except CheckpointVersionError as exc:
+        named = "RUN" if args.checkpoint is None else "--checkpoint"
+        _fail("evaluate", f"argument {named}: {exc}")
     plot_states(config.env, episodes, Path(out) / "states.png")
     plot_kde(config.env, episodes, Path(out) / "states_kde.png")
     save_episodes(episodes, Path(out) / EVAL_STATES)

@@ -72,6 +72,7 @@ except ImportError:  # pragma: no cover - tqdm is not a dependency
 
 __all__ = [
     "CHECKPOINT_VERSION",
+    "CheckpointVersionError",
     "ConfigError",
     "Progress",
     "ResumableEnv",
@@ -100,6 +101,10 @@ __all__ = [
 CHECKPOINT_VERSION = 1
 DISCRETE_ENVS = ("maze", "open_grid", "mountaincar")
 LOGGERS = ("csv", "tensorboard", "wandb")
+
+
+class CheckpointVersionError(RuntimeError):
+    """A checkpoint of another :data:`CHECKPOINT_VERSION`: refused."""
 
 
 class ConfigError(ValueError):
@@ -131,8 +136,10 @@ class RunConfig:
     #: cores) or ``"parallel"`` (:class:`~torchrl.envs.ParallelEnv`, one process
     #: per sub-env). Both resume exactly (see ``docs/training.md``).
     env_backend: Literal["serial", "parallel"] = "serial"
-    #: Seeds torch, numpy, ``random`` and the envs (sub-env ``i`` gets
-    #: ``seed + i``); the evaluation env gets ``seed + 10_000``.
+    #: Seeds torch, numpy, ``random`` and the envs: sub-env 0 gets ``seed``,
+    #: sub-env ``i + 1`` the seed TorchRL's ``set_seed`` chain derives from
+    #: sub-env ``i``'s (``torchrl._utils.seed_generator``, not ``seed + i``);
+    #: the evaluation env gets ``seed + 10_000``.
     seed: int = 0
     #: Half window of the CCSD estimate; ``None``: the paper's Table 2 value.
     tau: int | None = None
@@ -732,7 +739,7 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     """Reads a checkpoint written by this package (it holds pickled objects)."""
     state = torch.load(path, weights_only=False)
     if state.get("version") != CHECKPOINT_VERSION:
-        raise RuntimeError(
+        raise CheckpointVersionError(
             f"{path} is a version {state.get('version')} checkpoint; this package "
             f"reads version {CHECKPOINT_VERSION}."
         )
