@@ -74,3 +74,33 @@ def window_rewards(obs, action, next_obs, done, tau, sigma, sigma_y=None):
         if bool(np.asarray(done[t]).any()):
             window = []
     return np.asarray(rewards)
+
+
+def window_joint_rewards(obs, action, next_obs, done, tau, sigma, sigma_y=None):
+    """The MaxJDiv reward of each step of ONE env's trajectory, by a plain loop.
+
+    The window semantics of :func:`window_rewards` (last <= 2 tau transitions
+    of the episode; former = oldest n // 2, current = the rest; 0 while n < 2;
+    emptied after a done step), with :func:`joint_csd_reference` on each window.
+    """
+    t_len = len(obs)
+    obs = np.asarray(obs, dtype=np.float64).reshape(t_len, -1)
+    action = np.asarray(action, dtype=np.float64).reshape(t_len, -1)
+    next_obs = np.asarray(next_obs, dtype=np.float64).reshape(t_len, -1)
+    window, rewards = [], []
+    for t in range(t_len):
+        window.append((np.concatenate([obs[t], action[t]]), next_obs[t]))
+        window = window[-2 * tau :]
+        n = len(window)
+        if n < 2:
+            rewards.append(0.0)
+        else:
+            x = np.stack([w[0] for w in window])
+            y = np.stack([w[1] for w in window])
+            h = n // 2
+            rewards.append(
+                joint_csd_reference(x[:h], y[:h], x[h:], y[h:], sigma, sigma_y)
+            )
+        if bool(np.asarray(done[t]).any()):
+            window = []
+    return np.asarray(rewards)
