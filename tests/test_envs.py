@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
+from reference import window_rewards
+from test_batched import log_window_rewards
 from torchrl.envs import ParallelEnv
 from torchrl.envs.utils import check_env_specs
 
@@ -52,6 +54,15 @@ S..#...#.#.........#
 ##################.G"""
 
 MOVES = {0: (-1, 0), 1: (1, 0), 2: (0, -1), 3: (0, 1)}  # up, down, left, right
+# The paper's Table 2, (sigma, 2 tau), as docs/envs.md prints it.
+TABLE_2 = {
+    "thought": (1.0, 50),
+    "mountaincar": (0.1, 400),
+    "maze": (0.1, 50),
+    "hopper": (1.0, 400),
+    "halfcheetah": (1.0, 100),
+    "ant": (2.0, 50),
+}
 OBS_DIMS = {
     "maze": 2,
     "open_grid": 2,
@@ -205,8 +216,11 @@ class TestMazeLayout:
             walls = make_maze_walls(size, 0)
             assert walls.shape == (size, size)
             assert set(bfs_distances(walls)) == free_cells(walls)
-        with pytest.raises(ValueError, match="even"):
-            make_maze_walls(5)
+
+    @pytest.mark.parametrize("size", [5, 0, -2])
+    def test_bad_size(self, size):
+        with pytest.raises(ValueError, match=f"size must be even and >= 2, got {size}"):
+            make_maze_walls(size)
 
 
 class TestMazeEnv:
@@ -264,15 +278,22 @@ class TestMazeEnv:
         assert text.split("\n")[0] == "SA.#...#.#.........#"
         assert MazeEnv().render() is None
 
-    def test_bad_arguments(self):
-        with pytest.raises(ValueError, match="layout"):
+    def test_bad_layout(self):
+        with pytest.raises(ValueError, match="layout must be 'maze' or 'open'"):
             MazeEnv("spiral")
-        with pytest.raises(ValueError, match="render_mode"):
+
+    def test_bad_render_mode(self):
+        with pytest.raises(ValueError, match="render_mode must be None or 'ansi'"):
             MazeEnv(render_mode="human")
+
+    @pytest.mark.parametrize("action", [4, -1])
+    def test_bad_action(self, action):
         env = MazeEnv()
         env.reset()
-        with pytest.raises(ValueError, match="action"):
-            env.step(4)
+        with pytest.raises(
+            ValueError, match=rf"action must be in \[0, 4\), got {action}"
+        ):
+            env.step(action)
 
 
 class TestMakeEnv:
@@ -305,13 +326,14 @@ class TestMakeEnv:
             assert not torch.equal(a["observation"][0], run(1)["observation"][0])
 
     def test_paper_defaults_reach_the_transform(self):
-        assert PAPER_CCSD["mountaincar"] == (0.1, 400)
+        assert PAPER_CCSD == TABLE_2
         for name in ENV_NAMES:
             transform = make_env(name).transform[-1]
             assert isinstance(transform, MaxCondDivTransform)
-            sigma, tau = paper_ccsd(name)
-            assert (transform.sigma, transform.tau) == (sigma, tau)
-            assert 2 * tau == PAPER_CCSD["maze" if name == "open_grid" else name][1]
+            sigma, window = TABLE_2["maze" if name == "open_grid" else name]
+            assert paper_ccsd(name) == (sigma, window // 2)
+            assert (transform.sigma, transform.sigma_y) == (sigma, sigma)
+            assert 2 * transform.tau == window
         custom = make_env("ant", tau=7, sigma=0.5).transform[-1]
         assert (custom.tau, custom.sigma) == (7, 0.5)
 
@@ -366,14 +388,22 @@ class TestMakeEnv:
         living = make_env("hopper", maxconddiv=False)
         data = living.rollout(300, random_policy(living, 0))
         assert data.shape[0] == 300 and not data["next", "done"].any()
-        with pytest.raises(ValueError, match="health"):
-            make_env("halfcheetah", terminate_when_unhealthy=True)
 
-    def test_bad_names_and_options(self):
+    @pytest.mark.parametrize("name", ["halfcheetah", "maze", "mountaincar"])
+    def test_terminate_when_unhealthy_without_a_health_condition(self, name):
+        with pytest.raises(
+            ValueError, match=f"terminate_when_unhealthy=True: '{name}'"
+        ):
+            make_env(name, terminate_when_unhealthy=True)
+
+    def test_bad_name(self):
         with pytest.raises(ValueError, match="'maze', 'open_grid', 'mountaincar'"):
             make_env("thought")
-        with pytest.raises(ValueError, match="maxconddiv"):
-            make_env("maze", maxconddiv=False, tau=3)
+
+    @pytest.mark.parametrize("option", [{"tau": 3}, {"sigma": 0.5}])
+    def test_maxconddiv_options_without_maxconddiv(self, option):
+        with pytest.raises(ValueError, match="tau and sigma .* maxconddiv is False"):
+            make_env("maze", maxconddiv=False, **option)
 
     def test_picklable_constructor(self):
         factory = functools.partial(make_env, "hopper", seed=1)
@@ -384,11 +414,121 @@ class TestMakeEnv:
 
     @pytest.mark.slow
     def test_parallel_env(self):
+        """Each worker's rewards are the (log-domain: sigma = 0.1 on integer
+        cells underflows plain sums) reference of its own stream, tau = 25."""
         env = ParallelEnv(2, functools.partial(make_env, "maze"))
         try:
             check_env_specs(env)
-            data = env.rollout(30)
-            assert data["next", "intrinsic_reward"].shape == (2, 30, 1)
-            assert (data["next", "intrinsic_reward"][:, 2:] != 0).any()
+            data = env.rollout(60)
         finally:
             env.close()
+        assert data["next", "intrinsic_reward"].shape == (2, 60, 1)
+        assert not torch.equal(data["action"][0], data["action"][1])
+        for row in data.unbind(0):
+            expected = log_window_rewards(*reference_inputs(row, False), 25, 0.1)
+            assert (np.abs(expected) > 0.05).mean() > 0.5  # not a zero reward
+            got = row["next", "intrinsic_reward"].squeeze(-1).double().numpy()
+            np.testing.assert_allclose(got, expected, rtol=REWARD_RTOL, atol=1e-6)
+            np.testing.assert_array_equal(
+                row["next", "reward"], row["next", "intrinsic_reward"]
+            )
+
+
+# float32 rewards of the float64 incremental path: measured <= 5.5e-8 relative
+# off the reference; sigma 1 / 3000 off (1.5005 for 1.5) moves them >= 5e-4.
+REWARD_RTOL = 1e-6
+# long enough that the window (2 tau) fills and slides
+PAPER_STEPS = {"mountaincar": 410, "maze": 60, "ant": 60}
+
+
+def reference_inputs(data, continuous: bool):
+    """``(s_t, a_t, s_{t+1}, done)`` of a rollout ``[T]`` as numpy arrays; the
+    continuous actions rounded to two decimals, as the env received them."""
+    action = data["action"].double().numpy()
+    return (
+        data["observation"].double().numpy(),
+        np.round(action, 2) if continuous else action,
+        data["next", "observation"].double().numpy(),
+        data["next", "done"].numpy(),
+    )
+
+
+@pytest.fixture(scope="module", params=list(PAPER_STEPS))
+def paper_rollout(request):
+    """``make_env(name)`` (seed 0) under a random policy, and the same steps of
+    the env without rounding and MaxCondDiv (fed the rounded actions that the
+    first env's base received)."""
+    name = request.param
+    env = make_env(name)
+    steps = PAPER_STEPS[name]
+    data = env.rollout(steps, random_policy(env, 3), break_when_any_done=False)
+    continuous = env.base_env.action_spec.dtype.is_floating_point
+    sent = iter(data["action"].round(decimals=2) if continuous else data["action"])
+    raw_env = make_env(name, rounding=False, maxconddiv=False)
+    raw = raw_env.rollout(
+        steps, lambda td: td.set("action", next(sent)), break_when_any_done=False
+    )
+    return name, continuous, data, raw
+
+
+class TestPaperConfigurations:
+    """``make_env`` as the paper runs it: observations (and continuous actions)
+    rounded to two decimals, then MaxCondDiv with Table 2's sigma and 2 tau, and
+    sigma_y = sigma; the rewards are the reference's on the rounded values."""
+
+    def test_observations_are_the_env_s_rounded_to_two_decimals(self, paper_rollout):
+        name, _, data, raw = paper_rollout
+        for key in ("observation", ("next", "observation")):
+            raw_obs = raw[key].double().numpy()
+            np.testing.assert_allclose(
+                data[key].double().numpy(), np.round(raw_obs, 2), rtol=0, atol=1e-6
+            )
+            if name != "maze":  # the maze's cells are integers: nothing to round
+                assert np.abs(raw_obs - np.round(raw_obs, 2)).max() > 1e-3
+
+    def test_rewards_equal_the_reference(self, paper_rollout):
+        name, continuous, data, raw = paper_rollout
+        sigma, window = TABLE_2[name]
+        assert data["next", "done"].sum() == 0  # one episode, window never emptied
+        expected = log_window_rewards(
+            *reference_inputs(data, continuous), window // 2, sigma
+        )
+        assert (np.abs(expected[1:]) > 1e-2).mean() > 0.5  # not a zero reward
+        got = data["next", "intrinsic_reward"].squeeze(-1).double().numpy()
+        np.testing.assert_allclose(got, expected, rtol=REWARD_RTOL, atol=1e-7)
+        if name != "maze":  # (sigma = 0.1 on integer cells: plain sums underflow)
+            head = reference_inputs(data[:40], continuous)
+            plain = window_rewards(*head, window // 2, sigma)  # tests/reference.py
+            np.testing.assert_allclose(got[:40], plain, rtol=REWARD_RTOL, atol=1e-7)
+        # reward-free: "reward" is the intrinsic one, the env's reward is kept
+        np.testing.assert_array_equal(
+            data["next", "reward"], data["next", "intrinsic_reward"]
+        )
+        torch.testing.assert_close(
+            data["next", "extrinsic_reward"], raw["next", "reward"]
+        )
+
+    def test_a_wrong_setting_would_fail(self, paper_rollout):
+        """The comparison above tells the paper's settings from near ones: sigma
+        off by 1 / 3000, the window one pair shorter, the raw observations or
+        (continuous envs) the unrounded actions."""
+        name, continuous, data, raw = paper_rollout
+        sigma, window = TABLE_2[name]
+        got = data["next", "intrinsic_reward"].squeeze(-1).double().numpy()
+        s_t, a_t, s_next, done = reference_inputs(data, continuous)
+        tau = window // 2
+        wrong = [
+            ("sigma", (s_t, a_t, s_next, done), tau, sigma * (1 + 1 / 3000)),
+            ("tau", (s_t, a_t, s_next, done), tau - 1, sigma),
+        ]
+        if name != "maze":  # (integer cells: rounding changes nothing)
+            raw_s_t = raw["observation"].double().numpy()
+            raw_s_next = raw["next", "observation"].double().numpy()
+            inputs = (raw_s_t, a_t, raw_s_next, done)
+            wrong.append(("raw observations", inputs, tau, sigma))
+        if continuous:
+            inputs = (s_t, data["action"].double().numpy(), s_next, done)
+            wrong.append(("unrounded actions", inputs, tau, sigma))
+        for what, inputs, wrong_tau, wrong_sigma in wrong:
+            other = log_window_rewards(*inputs, wrong_tau, wrong_sigma)
+            assert not np.allclose(got, other, rtol=REWARD_RTOL, atol=1e-7), what
