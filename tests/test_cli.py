@@ -14,7 +14,7 @@ from torchrl_maxconddiv.cli import main
 from torchrl_maxconddiv.envs import make_env
 from torchrl_maxconddiv.evaluation import evaluate_episodes
 from torchrl_maxconddiv.trainers import RunFolder, evaluate_run
-from torchrl_maxconddiv.trainers.common import CHECKPOINT_VERSION, load_episodes
+from torchrl_maxconddiv.trainers.run_folder import CHECKPOINT_VERSION, load_episodes
 
 # A tiny MountainCar run: 200 frames, 2 envs, a 100-step evaluation.
 TINY = [
@@ -39,7 +39,8 @@ TINY = [
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("cli") / "run"
-    assert main(["train", *TINY, "--out", str(out)]) == 0
+    # checkpoints at 100 and 200
+    assert main(["train", *TINY, "--checkpoint-every", "100", "--out", str(out)]) == 0
     return out
 
 
@@ -59,7 +60,7 @@ def one_error_line(capsys) -> str:
 def test_help(command, capsys):
     assert main([*command, "--help"]) == 0
     out = capsys.readouterr().out
-    assert out.startswith("usage:")
+    assert out.startswith(" ".join(["usage:", "maxconddiv", *command[:1]]) + " ")
     if command == ["train"]:
         for option in ("--env", "--method", "--frames", "--envs", "--seed", "--out"):
             assert option in out
@@ -83,6 +84,17 @@ class TestErrors:
             (["train", "--set", "gamma=1.5"], "--set gamma"),
             (["train", "--set", "frames=3"], "--set"),
             (["train", "--env", "hopper", "--set", "hidden=0"], "--set hidden"),
+            (["train", "--set", "hidden=8,x"], "--set hidden"),
+            (["train", "--set", "activation=sigmoid"], "--set activation"),
+            (["train", "--set", "rounding=maybe"], "--set rounding"),
+            (["train", "--set", "tau=0"], "--set tau"),
+            (["train", "--method", "re3", "--set", "knn_k=0"], "--set knn_k"),
+            (
+                ["train", "--method", "rise", "--set", "rise_alpha=1"],
+                "--set rise_alpha",
+            ),
+            (["train", "--method", "icm", "--set", "icm_beta=1.5"], "--set icm_beta"),
+            (["train", "--method", "random", "--set", "gamma=0.5"], "--set"),
             (["nonsense"], "COMMAND"),
             (["plot"], "RUN"),
         ],
@@ -165,6 +177,37 @@ class TestErrors:
         assert main([*argv, "--eval-steps", "5", "--out", str(tmp_path / "e")]) == 2
         line = one_error_line(capsys)
         assert "--checkpoint" in line and version in line, line
+        assert not (run / "metrics.json").exists()
+
+    def test_damaged_checkpoints(self, tiny_run, tmp_path, capsys):
+        """The newest checkpoint truncated: one warning line naming it, and the
+        run resumes from the one before; none loads: one error line, exit 2."""
+        ref, run = tiny_run, tmp_path / "run"
+        shutil.copytree(ref, run)
+        (run / "metrics.json").unlink()
+        older, newest = RunFolder(run).checkpoint_paths()
+        newest.write_bytes(newest.read_bytes()[:1000])
+        capsys.readouterr()
+        assert main(["train", "--out", str(run), "--resume", "--quiet"]) == 0
+        line = one_error_line(capsys)
+        assert line.startswith("maxconddiv: warning: skipping unreadable checkpoint")
+        assert str(newest) in line, line
+        timing = {"train_seconds", "eval_seconds", "frames_per_second"}
+        got, expected = (
+            {k: v for k, v in json.loads((r / "metrics.json").read_text()).items()}
+            for r in (run, ref)
+        )
+        assert {k: v for k, v in got.items() if k not in timing} == {
+            k: v for k, v in expected.items() if k not in timing
+        }
+        (run / "metrics.json").unlink()
+        for path in RunFolder(run).checkpoint_paths():
+            path.write_bytes(b"garbage" * 100)
+        assert main(["train", "--out", str(run), "--resume", "--quiet"]) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 3, lines  # two warnings, one error
+        assert all("warning: skipping unreadable checkpoint" in x for x in lines[:2])
+        assert "error: argument --resume" in lines[2] and "no checkpoint" in lines[2]
         assert not (run / "metrics.json").exists()
 
 

@@ -17,7 +17,9 @@ from reference import window_rewards
 from torchrl.envs import RewardSum
 
 import torchrl_maxconddiv.evaluation as evaluation
-import torchrl_maxconddiv.trainers.common as common
+import torchrl_maxconddiv.trainers.evaluate as evaluate_module
+import torchrl_maxconddiv.trainers.logs as logs
+import torchrl_maxconddiv.trainers.train_env as train_env
 from torchrl_maxconddiv.envs import make_env
 from torchrl_maxconddiv.evaluation import evaluate_episodes
 from torchrl_maxconddiv.trainers import (
@@ -33,19 +35,18 @@ from torchrl_maxconddiv.trainers import (
     load_policy,
     train,
 )
-from torchrl_maxconddiv.trainers.common import (
+from torchrl_maxconddiv.trainers.evaluate import evaluate_policy
+from torchrl_maxconddiv.trainers.logs import Progress, TrainStats, read_scalars
+from torchrl_maxconddiv.trainers.loop import checkpoint_due
+from torchrl_maxconddiv.trainers.run_folder import (
     CHECKPOINT_VERSION,
     EVAL_STATES,
+    CheckpointError,
     CheckpointVersionError,
-    Progress,
-    ResumableEnv,
-    checkpoint_due,
-    evaluate_policy,
     load_checkpoint,
     load_episodes,
-    make_train_env,
-    read_scalars,
 )
+from torchrl_maxconddiv.trainers.train_env import ResumableEnv, make_train_env
 
 # Tiny budgets: a few hundred frames, small networks, short evaluations.
 TINY = dict(eval_steps=60, checkpoint_eval_steps=30, progress_every=0)
@@ -195,7 +196,8 @@ class TestEndToEnd:
         intrinsic = scalars["train/intrinsic_reward"][1]
         assert not np.allclose(extrinsic, intrinsic)  # the env's reward, logged
 
-    def test_ppo_normalize_advantage_reaches_the_loss(self, tmp_path, monkeypatch):
+    def test_ppo_normalize_advantage_reaches_the_loss(self, monkeypatch):
+        """``build_ppo`` (what the loop runs) gives the option to ``ClipPPOLoss``."""
         from torchrl_maxconddiv.trainers import ppo
 
         seen = []
@@ -206,11 +208,13 @@ class TestEndToEnd:
             return original(*args, **kwargs)
 
         monkeypatch.setattr(ppo, "ClipPPOLoss", recording)
-        train(tiny_ppo(frames=80, normalize_advantage=True), tmp_path / "on")
-        train(tiny_ppo(frames=80), tmp_path / "off")
+        for config in (tiny_ppo(normalize_advantage=True), tiny_ppo()):
+            env = make_train_env(config)
+            ppo.build_ppo(config, env)
+            env.close()
         assert seen == [True, False]
         with pytest.raises(ConfigError, match="normalize_advantage"):
-            train(tiny_ppo(normalize_advantage="yes"), tmp_path / "bad")
+            check(tiny_ppo(normalize_advantage="yes"))
 
     def test_random(self, random_run):
         path, metrics = random_run
@@ -388,7 +392,7 @@ def short_episode_run(request, tmp_path_factory) -> dict:
     sub-env: its transitions, the reference reward and the env's own reward."""
     config = short_dqn() if request.param == "dqn" else short_ppo()
     path = tmp_path_factory.mktemp(f"short-{request.param}") / "run"
-    batches, log_batch = [], common.TrainStats.log_batch
+    batches, log_batch = [], TrainStats.log_batch
 
     def spy(self, logger, batch, frames, extra=None):
         batches.append(batch.clone())
@@ -396,8 +400,8 @@ def short_episode_run(request, tmp_path_factory) -> dict:
 
     short = SHORT_EPISODES[config.env]
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(common, "make_env", functools.partial(make_env, **short))
-        patch.setattr(common.TrainStats, "log_batch", spy)
+        patch.setattr(train_env, "make_env", functools.partial(make_env, **short))
+        patch.setattr(TrainStats, "log_batch", spy)
         train(config, path)
     sigma, tau = config.ccsd()
     envs = []
@@ -632,14 +636,15 @@ class TestResume:
         run_killed_and_resumed(tiny_random(), tmp_path / "resumed", kill_after=4)
         assert_same_runs(random_run[0], tmp_path / "resumed", ())
 
-    def test_resume_twice(self, tmp_path):
-        config = tiny_dqn(checkpoint_every=200, checkpoint_eval_steps=0)
-        train(config, tmp_path / "whole")
-        path = tmp_path / "resumed"
-        assert train(config, path, stop_after_batches=3) is None  # resumes at 200
-        assert train(config, path, resume=True, stop_after_batches=3) is None
+    def test_resume_twice(self, dqn_run, tmp_path):
+        # checkpoints at 300 and 500: killed at 300, resumed there and killed at
+        # 500 (after 2 batches), resumed there to the end.
+        config, path = tiny_dqn(), tmp_path / "resumed"
+        assert train(config, path, stop_after_batches=3) is None
+        assert train(config, path, resume=True, stop_after_batches=2) is None
+        assert load_checkpoint(RunFolder(path).latest_checkpoint())["frames"] == 500
         train(config, path, resume=True)
-        assert_same_runs(tmp_path / "whole", path, ("policy", "loss", "optimizer"))
+        assert_same_runs(dqn_run[0], path, ("policy", "loss", "optimizer"))
 
     @pytest.mark.slow
     def test_parallel_env_resume_is_identical(self, tmp_path):
@@ -824,15 +829,13 @@ class TestEnv:
 
 
 def test_final_evaluation_runs_with_the_runs_threads(tmp_path, monkeypatch):
-    import torchrl_maxconddiv.trainers.common as common
-
-    seen, evaluate = [], common.evaluate_policy
+    seen, evaluate = [], evaluate_module.evaluate_policy
 
     def spy(*args, **kwargs):
         seen.append(torch.get_num_threads())
         return evaluate(*args, **kwargs)
 
-    monkeypatch.setattr(common, "evaluate_policy", spy)
+    monkeypatch.setattr(evaluate_module, "evaluate_policy", spy)
     before = torch.get_num_threads()
     torch.set_num_threads(2)  # as TorchRL leaves it after closing the SerialEnv
     try:
@@ -928,9 +931,7 @@ class TestConfig:
 
 
 def test_progress_prints_plain_lines_without_tqdm(monkeypatch):
-    import torchrl_maxconddiv.trainers.common as common
-
-    monkeypatch.setattr(common, "_tqdm", None)
+    monkeypatch.setattr(logs, "_tqdm", None)
     stream = io.StringIO()
     progress = Progress(total=300, initial=0, every=2, stream=stream)
     for frames in (100, 200, 300):
@@ -954,3 +955,198 @@ def test_resume_after_training_only_evaluates(dqn_run, tmp_path):
         k: v for k, v in first.items() if k not in timing
     }
     assert (path / "logs/run/scalars/train/intrinsic_reward.csv").read_text() == rows
+
+
+# ------------------------------------------------------- damaged checkpoints
+def truncate(path: Path) -> None:
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+
+
+def garble(path: Path) -> None:
+    path.write_bytes(b"not a checkpoint \x00\xff" * 64)
+
+
+class TestDamagedCheckpoints:
+    def test_truncated_newest_is_skipped(self, dqn_run, tmp_path):
+        """The newest checkpoint (600) cut in half: a warning names it, the run
+        resumes from 500 and ends exactly as the uninterrupted run."""
+        path = copy_run(dqn_run[0], tmp_path / "run")
+        (path / "metrics.json").unlink()
+        newest = RunFolder(path).latest_checkpoint()
+        assert newest.name == "frames_000000000600.pt"
+        truncate(newest)
+        with pytest.warns(RuntimeWarning, match=f"unreadable checkpoint {newest}"):
+            train(tiny_dqn(), path, resume=True)
+        assert_same_runs(dqn_run[0], path, ("policy", "loss", "optimizer"))
+
+    def test_no_checkpoint_loads(self, dqn_run, tmp_path):
+        path = copy_run(dqn_run[0], tmp_path / "run")
+        (path / "metrics.json").unlink()
+        older, newest = RunFolder(path).checkpoint_paths()
+        truncate(newest)
+        garble(older)
+        with pytest.warns(RuntimeWarning) as warned:
+            with pytest.raises(CheckpointError, match="no checkpoint of .* loads"):
+                train(tiny_dqn(), path, resume=True)
+        messages = [str(w.message) for w in warned]
+        assert [m for m in messages if "unreadable" in m] == [
+            m for m in messages if str(newest) in m or str(older) in m
+        ]
+        assert any(str(newest) in m for m in messages)
+        assert any(str(older) in m for m in messages)
+        assert all("\n" not in m for m in messages)  # one line each
+        assert not (path / "metrics.json").exists()
+
+
+# ------------------------------------------------- the other intrinsic rewards
+LEARNED = ("icm", "rnd")
+
+
+def tiny_method(method: str, env: str = "mountaincar"):
+    """200 frames for the learned rewards (a checkpoint at 100 to resume from),
+    100 for the others, 50 on PPO."""
+    frames = 200 if method in LEARNED else 100
+    common = dict(
+        frames=50 if env == "hopper" else frames,
+        num_envs=2,
+        checkpoint_every=100,
+        reward_hidden=16,
+        reward_features=8,
+        knn_memory=50,
+        eval_steps=20,
+        checkpoint_eval_steps=0,
+        progress_every=0,
+    )
+    if env == "hopper":
+        return tiny_ppo(method=method, traj_length=25, minibatch_size=25, **common)
+    return tiny_dqn(
+        method=method,
+        frames_per_batch=50,
+        init_random_frames=50,
+        updates_per_batch=2,
+        batch_size=16,
+        hidden=(8,),
+        **common,
+    )
+
+
+EXPECTED_TRANSFORM = {
+    "maxjdiv": "MaxCondDivTransform",
+    "re3": "RE3Transform",
+    "rise": "RISETransform",
+    "icm": "ICMTransform",
+    "rnd": "IntrinsicRewardAdapter",
+}
+
+
+@pytest.fixture(
+    scope="module",
+    params=[("maxjdiv", "mountaincar"), ("re3", "maze"), ("rise", "mountaincar")]
+    + [("icm", "mountaincar"), ("rnd", "mountaincar"), ("icm", "hopper")],
+    ids=lambda p: "-".join(p),
+)
+def method_run(request, tmp_path_factory) -> dict:
+    """A tiny run of another ``--method``: its folder, every logged batch, the
+    reward it built and (learned rewards) the reward loss's first parameters."""
+    import torchrl_maxconddiv.trainers.loop as loop
+
+    method, env = request.param
+    config = tiny_method(method, env)
+    path = tmp_path_factory.mktemp(f"{method}-{env}") / "run"
+    batches, built, log_batch = [], [], TrainStats.log_batch
+
+    def spy(self, logger, batch, frames, extra=None):
+        batches.append(batch.clone())
+        return log_batch(self, logger, batch, frames, extra)
+
+    def make_reward(config, probe, original=loop.make_reward):
+        reward = original(config, probe)
+        initial = None if reward.loss is None else reward.loss.state_dict()
+        built.append((reward, {k: v.clone() for k, v in (initial or {}).items()}))
+        return reward
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(TrainStats, "log_batch", spy)
+        patch.setattr(loop, "make_reward", make_reward)
+        metrics = train(config, path)
+    return {
+        "method": method,
+        "config": config,
+        "path": path,
+        "metrics": metrics,
+        "batches": batches,
+        "reward": built[0][0],
+        "initial": built[0][1],
+    }
+
+
+class TestMethods:
+    def test_the_methods_reward_reaches_the_loss(self, method_run):
+        """The env carries the method's transform, the loss reads its reward
+        (``("next", "reward")``), and the logged mean is the batch's mean."""
+        config, path = method_run["config"], method_run["path"]
+        assert_finished_run(path, config)
+        assert method_run["metrics"]["method"] == method_run["method"]
+        reward = method_run["reward"]
+        assert type(reward.transform).__name__ == EXPECTED_TRANSFORM[config.method]
+        if config.method == "maxjdiv":
+            assert reward.transform.divergence == "joint"
+        steps, logged = read_scalars(RunFolder(path))["train/intrinsic_reward"]
+        assert len(logged) == len(method_run["batches"]) == steps.size
+        for batch, value in zip(method_run["batches"], logged, strict=True):
+            intrinsic = batch["next", "intrinsic_reward"]
+            assert torch.equal(batch["next", "reward"], intrinsic)
+            assert value == pytest.approx(intrinsic.mean().item(), rel=1e-6)
+        rewards = torch.cat(
+            [b["next", "intrinsic_reward"] for b in method_run["batches"]]
+        )
+        assert torch.isfinite(rewards).all() and rewards.std() > 0
+
+    def test_learned_reward_trains_and_is_checkpointed(self, method_run):
+        reward = method_run["reward"]
+        if method_run["method"] not in LEARNED:
+            assert reward.loss is None
+            return
+        state = load_checkpoint(RunFolder(method_run["path"]).latest_checkpoint())
+        final = state["reward"]["loss"]
+        changed = [k for k in method_run["initial"] if k in final]
+        changed = [
+            k for k in changed if not torch.equal(final[k], method_run["initial"][k])
+        ]
+        assert changed  # the reward's networks trained
+        assert state["reward"]["optimizer"]["state"]  # Adam's moments are saved
+        scalars = read_scalars(RunFolder(method_run["path"]))
+        assert np.isfinite(scalars["train/reward_loss"][1]).all()
+
+    def test_learned_reward_resumes_exactly(self, method_run, tmp_path):
+        if method_run["method"] not in LEARNED or method_run["config"].env == "hopper":
+            pytest.skip("exact resume of the learned rewards: on DQN")
+        config = method_run["config"]
+        run_killed_and_resumed(config, tmp_path / "resumed", kill_after=3)
+        assert_same_runs(
+            method_run["path"],
+            tmp_path / "resumed",
+            ("policy", "loss", "optimizer", "reward"),
+        )
+
+    @pytest.mark.parametrize(
+        ("options", "field"),
+        [
+            (dict(method="maxent"), "method"),
+            (dict(method="random"), "method"),
+            (dict(method="re3", knn_k=0), "knn_k"),
+            (dict(method="rise", rise_alpha=1.0), "rise_alpha"),
+            (dict(method="icm", icm_beta=1.5), "icm_beta"),
+            (dict(method="rnd", rnd_update_fraction=0.0), "rnd_update_fraction"),
+            (dict(method="icm", reward_lr=-1.0), "reward_lr"),
+        ],
+    )
+    def test_bad_method_options_name_the_field(self, options, field, tmp_path):
+        config = tiny_dqn(**options)
+        with pytest.raises(ConfigError) as info:
+            train(config, tmp_path / "run")
+        assert info.value.field == field
+        assert not (tmp_path / "run").exists()
+        with pytest.raises(ConfigError, match="method"):
+            check(tiny_random(method="icm"))

@@ -2,9 +2,10 @@
 
 ``maxconddiv train --env mountaincar`` trains the paper's agent on MaxCondDiv's
 reward (DQN for MountainCar and the maze, PPO for MuJoCo) into a run folder;
-``--method random`` runs the random baseline with the same budget and
-evaluation. ``maxconddiv <command> --help`` lists each command's options, and
-``docs/training.md`` describes the run folder.
+``--method`` trains the same agent on another intrinsic reward (``maxjdiv``,
+``re3``, ``rise``, ``icm``, ``rnd``), and ``--method random`` runs the random
+baseline with the same budget and evaluation. ``maxconddiv <command> --help``
+lists each command's options, and ``docs/training.md`` describes the run folder.
 
 Bad arguments exit with code 2 and one line on stderr naming the argument.
 
@@ -20,10 +21,15 @@ import dataclasses
 import sys
 import types
 import typing
+import warnings
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin, get_type_hints
 
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
 from torchrl_maxconddiv.envs import ENV_NAMES
+from torchrl_maxconddiv.experiments import thought_experiment
 from torchrl_maxconddiv.trainers import (
     METHODS,
     ConfigError,
@@ -36,9 +42,18 @@ from torchrl_maxconddiv.trainers import (
     evaluate_run,
     train,
 )
-from torchrl_maxconddiv.trainers.common import (
-    LOGGERS,
+from torchrl_maxconddiv.trainers.config import LOGGERS
+from torchrl_maxconddiv.trainers.evaluate import EVAL_SEED_OFFSET
+from torchrl_maxconddiv.trainers.plots import (
+    plot_kde,
+    plot_learning_curves,
+    plot_states,
+)
+from torchrl_maxconddiv.trainers.run_folder import (
+    EVAL_STATES,
+    CheckpointError,
     CheckpointVersionError,
+    save_episodes,
     write_json,
 )
 
@@ -76,6 +91,7 @@ def _int_at_least(low: int):
 # Command-line name of each config field that has its own option.
 _OPTIONS = {
     "env": "--env",
+    "method": "--method",
     "frames": "--frames",
     "num_envs": "--envs",
     "env_backend": "--backend",
@@ -114,8 +130,8 @@ def _parser() -> _Parser:
         "--method",
         choices=METHODS,
         default=None,
-        help="maxconddiv (train on the intrinsic reward) or random (uniform "
-        "actions); default maxconddiv",
+        help="the intrinsic reward trained on: maxconddiv (default), maxjdiv, "
+        "re3, rise, icm, rnd; or random (uniform actions)",
     )
     train_p.add_argument(
         "--frames",
@@ -261,14 +277,14 @@ def main(argv: list[str] | None = None) -> int:
     """Runs the command line; returns the exit code (2 for bad arguments)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "thought-experiment":
-        from torchrl_maxconddiv.experiments import thought_experiment
-
-        return thought_experiment.main(argv[1:])
+        return thought_experiment.main(argv[1:], prog=f"{PROG} thought-experiment")
     parser = _parser()
     try:
         args = parser.parse_args(argv)
         command = {"train": _train, "evaluate": _evaluate, "plot": _plot}[args.command]
-        return command(args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _one_line_warning
+            return command(args)
     except SystemExit as exc:  # --help
         return int(exc.code or 0)
     except UsageError as exc:
@@ -279,37 +295,53 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def _one_line_warning(message, category, filename, lineno, file=None, line=None):
+    """Our own warnings (e.g. a skipped damaged checkpoint) as one line on stderr."""
+    print(f"{PROG}: warning: {message}", file=sys.stderr if file is None else file)
+
+
 # ----------------------------------------------------------------------- train
 def _fail(command: str, message: str) -> typing.NoReturn:
     raise UsageError(f"{PROG} {command}: error: {message}")
 
 
-def _parse_value(cls: type, field: str, text: str) -> Any:
-    """``text`` as a value of the config field ``field`` (by its type hint)."""
-    hint = get_type_hints(cls)[field]
-    options = [a for a in get_args(hint)] if _is_union(hint) else [hint]
-    if type(None) in options:
-        if text.lower() in ("none", "null"):
-            return None
-        options.remove(type(None))
+def _describe(hint: Any) -> str:
+    """What a value of a field of type ``hint`` must be, for error lines."""
+    options = (
+        [a for a in get_args(hint) if a is not type(None)]
+        if _is_union(hint)
+        else [hint]
+    )
     kind = options[0]
     if get_origin(kind) is Literal:
-        if text not in get_args(kind):
-            raise ValueError(f"must be one of {', '.join(get_args(kind))}")
-        return text
+        return f"must be one of {', '.join(get_args(kind))}"
     if get_origin(kind) is tuple:
-        try:
-            return tuple(int(part) for part in text.split(",") if part.strip())
-        except ValueError:
-            raise ValueError("must be integers separated by commas") from None
+        return "must be integers separated by commas"
     if kind is bool:
-        if text.lower() not in ("true", "false", "1", "0"):
-            raise ValueError("must be true or false")
-        return text.lower() in ("true", "1")
+        return "must be true or false"
+    return f"must be of type {getattr(kind, '__name__', kind)}"
+
+
+def _parse_value(cls: type, field: str, text: str) -> Any:
+    """``text`` as a value of the config field ``field`` (OmegaConf's typed merge).
+
+    ``none`` / ``null`` give ``None`` where the field allows it; a tuple field
+    takes comma-separated values (``hidden=32,32``).
+    """
+    hint = get_type_hints(cls)[field]
+    if text.lower() in ("none", "null"):
+        text = "null"
+    elif get_origin(hint) is tuple and not text.startswith("["):
+        text = f"[{text}]"
+    if get_origin(hint) is not tuple and text.startswith("["):
+        raise ValueError(_describe(hint))
+    schema = OmegaConf.structured(cls)
     try:
-        return kind(text)
-    except ValueError:
-        raise ValueError(f"must be of type {kind.__name__}") from None
+        merged = OmegaConf.merge(schema, OmegaConf.from_dotlist([f"{field}={text}"]))
+        value = merged[field]
+    except OmegaConfBaseException:
+        raise ValueError(_describe(hint)) from None
+    return tuple(value) if get_origin(hint) is tuple else value
 
 
 def _is_union(hint: Any) -> bool:
@@ -390,7 +422,7 @@ def _train(args: argparse.Namespace) -> int:
         _fail("train", f"argument --out: {exc}")
     try:
         metrics = train(config, out, resume=args.resume)
-    except CheckpointVersionError as exc:  # raised before any training
+    except (CheckpointVersionError, CheckpointError) as exc:  # before any training
         _fail("train", f"argument --resume: {exc}")
     except KeyboardInterrupt:
         print(
@@ -456,13 +488,6 @@ def _print_metrics(metrics: dict[str, Any], path: Path) -> None:
 
 # -------------------------------------------------------------------- evaluate
 def _evaluate(args: argparse.Namespace) -> int:
-    from torchrl_maxconddiv.trainers.common import (
-        EVAL_SEED_OFFSET,
-        EVAL_STATES,
-        save_episodes,
-    )
-    from torchrl_maxconddiv.trainers.plots import plot_kde, plot_states
-
     folder = RunFolder(args.run)
     if not (folder.path / RunFolder.CONFIG).is_file():
         _fail(
@@ -516,8 +541,6 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 # ------------------------------------------------------------------------ plot
 def _plot(args: argparse.Namespace) -> int:
-    from torchrl_maxconddiv.trainers.plots import plot_learning_curves
-
     folders = [RunFolder(path) for path in args.runs]
     for folder in folders:
         if not (folder.path / "logs" / "run" / "scalars").is_dir():

@@ -7,20 +7,35 @@ and again without error), so ``GymEnv("MaxCondDiv/Maze-v0")`` works.
 See ``docs/envs.md``.
 """
 
-from torchrl_maxconddiv.envs.factory import ENV_NAMES, PAPER_CCSD, make_env, paper_ccsd
+from torchrl_maxconddiv.envs.factory import (
+    CONTINUOUS_ENVS,
+    DISCRETE_ENVS,
+    ENV_FACTS,
+    ENV_NAMES,
+    PAPER_CCSD,
+    EnvFacts,
+    env_facts,
+    make_env,
+    paper_ccsd,
+)
 from torchrl_maxconddiv.envs.maze import GOAL, MAZE_WALLS, START, MazeEnv
 from torchrl_maxconddiv.envs.registration import ENV_IDS, register_envs
 
 register_envs()
 
 __all__ = [
+    "CONTINUOUS_ENVS",
+    "DISCRETE_ENVS",
+    "ENV_FACTS",
     "ENV_IDS",
     "ENV_NAMES",
+    "EnvFacts",
     "GOAL",
     "MAZE_WALLS",
     "PAPER_CCSD",
     "START",
     "MazeEnv",
+    "env_facts",
     "make_env",
     "paper_ccsd",
     "register_envs",

@@ -18,44 +18,86 @@ from torchrl_maxconddiv.envs.registration import (
 )
 from torchrl_maxconddiv.transforms import MaxCondDivTransform, RoundTransform
 
-__all__ = ["ENV_NAMES", "PAPER_CCSD", "make_env", "paper_ccsd"]
-
-#: The paper's Table 2: ``(sigma, 2 * tau)`` of the CCSD estimate, per env.
-PAPER_CCSD: dict[str, tuple[float, int]] = {
-    "thought": (1.0, 50),
-    "mountaincar": (0.1, 400),
-    "maze": (0.1, 50),
-    "hopper": (1.0, 400),
-    "halfcheetah": (1.0, 100),
-    "ant": (2.0, 50),
-}
+__all__ = [
+    "CONTINUOUS_ENVS",
+    "DISCRETE_ENVS",
+    "ENV_FACTS",
+    "ENV_NAMES",
+    "PAPER_CCSD",
+    "EnvFacts",
+    "env_facts",
+    "make_env",
+    "paper_ccsd",
+]
 
 
 @dataclass(frozen=True)
-class _EnvInfo:
+class EnvFacts:
+    """What the package knows about one env name: every table reads this one.
+
+    Attributes:
+        env_id (str): the gymnasium id (see ``docs/envs.md``).
+        discrete (bool): discrete (one-hot) actions, which are never rounded.
+        trainer (str): the paper's oracle for it: ``"dqn"`` (Q-learning) or
+            ``"ppo"``.
+        sigma (float): the kernel width of the paper's Table 2.
+        window (int): Table 2's window ``2 tau``.
+        has_health (bool): accepts ``terminate_when_unhealthy``.
+        grid_cells (bool): a grid world (one observation per cell).
+
+    The evaluation grid of each name is
+    :data:`torchrl_maxconddiv.evaluation.EVAL_GRIDS` (keyed by the same names).
+    """
+
     env_id: str
-    discrete: bool  # discrete actions: not rounded
-    ccsd: str  # key of PAPER_CCSD
-    has_health: bool  # accepts terminate_when_unhealthy
+    discrete: bool
+    trainer: str
+    sigma: float
+    window: int
+    has_health: bool = False
+    grid_cells: bool = False
 
 
-_ENVS: dict[str, _EnvInfo] = {
-    "maze": _EnvInfo(MAZE_ID, True, "maze", False),
-    "open_grid": _EnvInfo(OPEN_GRID_ID, True, "maze", False),
-    "mountaincar": _EnvInfo(MOUNTAINCAR_ID, True, "mountaincar", False),
-    "hopper": _EnvInfo(HOPPER_ID, False, "hopper", True),
-    "halfcheetah": _EnvInfo(HALFCHEETAH_ID, False, "halfcheetah", False),
-    "ant": _EnvInfo(ANT_ID, False, "ant", True),
+#: The env names of :func:`make_env` and their facts.
+ENV_FACTS: dict[str, EnvFacts] = {
+    "maze": EnvFacts(MAZE_ID, True, "dqn", 0.1, 50, grid_cells=True),
+    "open_grid": EnvFacts(OPEN_GRID_ID, True, "dqn", 0.1, 50, grid_cells=True),
+    "mountaincar": EnvFacts(MOUNTAINCAR_ID, True, "dqn", 0.1, 400),
+    "hopper": EnvFacts(HOPPER_ID, False, "ppo", 1.0, 400, has_health=True),
+    "halfcheetah": EnvFacts(HALFCHEETAH_ID, False, "ppo", 1.0, 100),
+    "ant": EnvFacts(ANT_ID, False, "ppo", 2.0, 50, has_health=True),
 }
 
 #: The names :func:`make_env` accepts.
-ENV_NAMES: tuple[str, ...] = tuple(_ENVS)
+ENV_NAMES: tuple[str, ...] = tuple(ENV_FACTS)
+#: Names with discrete actions (DQN's), and with continuous ones (PPO's).
+DISCRETE_ENVS: tuple[str, ...] = tuple(n for n, f in ENV_FACTS.items() if f.discrete)
+CONTINUOUS_ENVS: tuple[str, ...] = tuple(
+    n for n, f in ENV_FACTS.items() if not f.discrete
+)
+
+#: The paper's Table 2: ``(sigma, 2 * tau)`` of the CCSD estimate, per env of the
+#: paper (read from :data:`ENV_FACTS`; ``open_grid`` is not in the paper).
+PAPER_CCSD: dict[str, tuple[float, int]] = {
+    "thought": (1.0, 50),
+    **{
+        name: (facts.sigma, facts.window)
+        for name, facts in ENV_FACTS.items()
+        if name != "open_grid"
+    },
+}
 
 
-def _info(name: str) -> _EnvInfo:
-    if name not in _ENVS:
+def env_facts(name: str) -> EnvFacts:
+    """The :class:`EnvFacts` of ``name``; ``ValueError`` naming the valid ones.
+
+    Examples:
+        >>> env_facts("ant").trainer, env_facts("maze").discrete
+        ('ppo', True)
+    """
+    if name not in ENV_FACTS:
         raise ValueError(f"Unknown env name {name!r}; valid names: {list(ENV_NAMES)}.")
-    return _ENVS[name]
+    return ENV_FACTS[name]
 
 
 def paper_ccsd(name: str) -> tuple[float, int]:
@@ -69,8 +111,8 @@ def paper_ccsd(name: str) -> tuple[float, int]:
         >>> paper_ccsd("open_grid") == paper_ccsd("maze")
         True
     """
-    sigma, window = PAPER_CCSD[_info(name).ccsd]
-    return sigma, window // 2
+    facts = env_facts(name)
+    return facts.sigma, facts.window // 2
 
 
 def make_env(
@@ -137,7 +179,7 @@ def make_env(
         >>> make_env("ant", maxconddiv=False).observation_spec["observation"].shape
         torch.Size([29])
     """
-    info = _info(name)
+    info = env_facts(name)
     if not maxconddiv and (tau is not None or sigma is not None):
         raise ValueError("tau and sigma are MaxCondDiv options: maxconddiv is False.")
     gym_kwargs = dict(kwargs)

@@ -19,6 +19,7 @@ Examples:
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -26,35 +27,34 @@ from typing import Any
 
 import torch
 
-from torchrl_maxconddiv.trainers.common import (
-    ConfigError,
-    RunConfig,
-    RunFolder,
-    evaluate_policy,
-    load_checkpoint,
-    make_eval_env,
-)
+from torchrl_maxconddiv.envs import env_facts
+from torchrl_maxconddiv.trainers.config import METHODS, ConfigError, RunConfig
 from torchrl_maxconddiv.trainers.dqn import (
     DQNConfig,
-    check_dqn_config,
+    build_dqn,
     make_dqn_policy,
     train_dqn,
 )
+from torchrl_maxconddiv.trainers.evaluate import evaluate_policy
+from torchrl_maxconddiv.trainers.loop import Algorithm, train_loop
 from torchrl_maxconddiv.trainers.ppo import (
     PPOConfig,
-    check_ppo_config,
+    build_ppo,
     make_ppo_modules,
     train_ppo,
 )
 from torchrl_maxconddiv.trainers.random_baseline import (
     RandomConfig,
-    check_random_config,
+    build_random,
     train_random,
 )
+from torchrl_maxconddiv.trainers.run_folder import RunFolder, load_checkpoint
+from torchrl_maxconddiv.trainers.train_env import make_eval_env
 
 __all__ = [
     "ALGORITHMS",
     "METHODS",
+    "Algorithm",
     "ConfigError",
     "DQNConfig",
     "PPOConfig",
@@ -69,49 +69,50 @@ __all__ = [
     "load_policy",
     "train",
     "train_dqn",
+    "train_loop",
     "train_ppo",
     "train_random",
 ]
 
-#: ``algorithm`` name -> (config class, train function, config check).
-ALGORITHMS: dict[str, tuple[type[RunConfig], Callable[..., Any], Callable]] = {
-    "dqn": (DQNConfig, train_dqn, check_dqn_config),
-    "ppo": (PPOConfig, train_ppo, check_ppo_config),
-    "random": (RandomConfig, train_random, check_random_config),
+#: ``algorithm`` name -> (config class, the algorithm's part of the loop).
+ALGORITHMS: dict[str, tuple[type[RunConfig], Callable[..., Algorithm]]] = {
+    "dqn": (DQNConfig, build_dqn),
+    "ppo": (PPOConfig, build_ppo),
+    "random": (RandomConfig, build_random),
 }
-#: What ``--method`` accepts.
-METHODS = ("maxconddiv", "random")
 
 
-def default_config(env: str, method: str = "maxconddiv", **options: Any) -> RunConfig:
-    """The config of ``method`` on ``env``, the other options at their defaults.
-
-    ``"maxconddiv"`` trains DQN on the discrete envs (maze, open grid,
-    MountainCar) and PPO on MuJoCo; ``"random"`` is the random baseline.
-    ``options`` are config fields (``frames=...``); an unknown one raises
-    :class:`ConfigError`.
+def config_class(env: str, method: str = "maxconddiv") -> type[RunConfig]:
+    """The config class of ``method`` on ``env``: the random baseline's, or the
+    trainer the paper uses for the env (:func:`~torchrl_maxconddiv.envs.env_facts`).
     """
     if method not in METHODS:
         raise ConfigError(
             "method", f"must be one of {', '.join(METHODS)}, got {method!r}."
         )
     if method == "random":
-        cls = RandomConfig
-    elif env in ("hopper", "halfcheetah", "ant"):
-        cls = PPOConfig
-    else:
-        cls = DQNConfig
-    names = {f.name for f in _fields(cls)}
+        return RandomConfig
+    try:
+        trainer = env_facts(env).trainer
+    except ValueError:
+        trainer = "dqn"  # the env check names the bad env
+    return ALGORITHMS[trainer][0]
+
+
+def default_config(env: str, method: str = "maxconddiv", **options: Any) -> RunConfig:
+    """The config of ``method`` on ``env``, the other options at their defaults.
+
+    Every intrinsic reward of :data:`METHODS` trains DQN on the discrete envs
+    (maze, open grid, MountainCar) and PPO on MuJoCo; ``"random"`` is the random
+    baseline. ``options`` are config fields (``frames=...``); an unknown one
+    raises :class:`ConfigError`.
+    """
+    cls = config_class(env, method)
+    names = {f.name for f in dataclasses.fields(cls)}
     for name in options:
         if name not in names:
             raise ConfigError(name, f"is not an option of {cls.__name__}.")
-    return cls(env=env, **options)
-
-
-def _fields(cls):
-    import dataclasses
-
-    return dataclasses.fields(cls)
+    return cls(env=env, method=method, **options)
 
 
 def config_from_dict(data: dict[str, Any]) -> RunConfig:
@@ -121,7 +122,7 @@ def config_from_dict(data: dict[str, Any]) -> RunConfig:
         raise ValueError(f"unknown algorithm {algorithm!r} in config.json.")
     cls = ALGORITHMS[algorithm][0]
     values = dict(data["config"])
-    for f in _fields(cls):
+    for f in dataclasses.fields(cls):
         if isinstance(values.get(f.name), list):
             values[f.name] = tuple(values[f.name])
     return cls(**values)
@@ -129,18 +130,7 @@ def config_from_dict(data: dict[str, Any]) -> RunConfig:
 
 def check(config: RunConfig) -> None:
     """Validates ``config``; raises :class:`ConfigError` naming the bad field."""
-    ALGORITHMS[config.algorithm][2](config)
-
-
-def config_class(env: str, method: str = "maxconddiv") -> type[RunConfig]:
-    """The config class :func:`default_config` uses for ``env`` and ``method``."""
-    if method not in METHODS:
-        raise ConfigError(
-            "method", f"must be one of {', '.join(METHODS)}, got {method!r}."
-        )
-    if method == "random":
-        return RandomConfig
-    return PPOConfig if env in ("hopper", "halfcheetah", "ant") else DQNConfig
+    config.check()
 
 
 def train(
@@ -151,8 +141,12 @@ def train(
     stop_after_batches: int | None = None,
 ) -> dict[str, Any] | None:
     """Runs the trainer of ``config`` (DQN, PPO or the random baseline)."""
-    return ALGORITHMS[config.algorithm][1](
-        config, out, resume=resume, stop_after_batches=stop_after_batches
+    return train_loop(
+        config,
+        out,
+        ALGORITHMS[config.algorithm][1],
+        resume=resume,
+        stop_after_batches=stop_after_batches,
     )
 
 

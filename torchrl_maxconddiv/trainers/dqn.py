@@ -25,44 +25,40 @@ Examples:
 from __future__ import annotations
 
 import os
-import time
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
 from tensordict.nn import TensorDictSequential
 from torch import nn
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.modules import MLP, EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, SoftUpdate
 
+from torchrl_maxconddiv.envs import env_facts
 from torchrl_maxconddiv.envs.maze import MAZE_SIZE
-from torchrl_maxconddiv.trainers.common import (
+from torchrl_maxconddiv.trainers.config import (
     ConfigError,
-    Progress,
     RunConfig,
-    RunFolder,
-    TrainStats,
     batch_frames,
     check_choice,
     check_config,
     check_int,
+    check_number,
     check_positive,
-    checkpoint_due,
-    checkpoint_eval,
-    finish_run,
-    load_checkpoint,
-    make_logger,
-    make_train_env,
-    policy_in_key,
-    restore_training,
-    seed_everything,
-    training_state,
+    check_trainer_env,
 )
+from torchrl_maxconddiv.trainers.loop import Algorithm, train_loop
+from torchrl_maxconddiv.trainers.train_env import policy_in_key
 
-__all__ = ["DQNConfig", "check_dqn_config", "make_dqn_policy", "train_dqn"]
+__all__ = [
+    "DQNConfig",
+    "build_dqn",
+    "check_dqn_config",
+    "make_dqn_policy",
+    "train_dqn",
+]
 
 _ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
 
@@ -117,17 +113,17 @@ class DQNConfig(RunConfig):
     def resolved(self) -> dict[str, Any]:
         return {"frames_per_batch": batch_frames(self.frames_per_batch, self)}
 
+    def check(self) -> None:
+        check_dqn_config(self)
+
 
 def check_dqn_config(config: DQNConfig) -> None:
     """Validates a :class:`DQNConfig`; raises ``ConfigError`` naming the field."""
     check_config(config)
-    if config.env not in ("maze", "open_grid", "mountaincar"):
-        raise ConfigError(
-            "env", f"DQN needs discrete actions: {config.env!r} is continuous."
-        )
-    check_positive("gamma", config.gamma)
-    if config.gamma >= 1:
-        raise ConfigError("gamma", f"must be < 1, got {config.gamma!r}.")
+    check_trainer_env(config, "dqn")
+    if config.method == "random":
+        raise ConfigError("method", "'random' is RandomConfig's, not DQN's.")
+    check_number("gamma", config.gamma, high=1.0)
     check_int("frames_per_batch", config.frames_per_batch, 1)
     if config.frames_per_batch % config.num_envs:
         raise ConfigError(
@@ -144,19 +140,14 @@ def check_dqn_config(config: DQNConfig) -> None:
         raise ConfigError("hidden", f"must be positive ints, got {config.hidden!r}.")
     check_choice("activation", config.activation, tuple(_ACTIVATIONS))
     check_choice("q_input", config.q_input, ("coords", "cell_onehot"))
-    if config.q_input == "cell_onehot" and config.env not in ("maze", "open_grid"):
+    if config.q_input == "cell_onehot" and not env_facts(config.env).grid_cells:
         raise ConfigError(
             "q_input", f"'cell_onehot' needs a grid env, not {config.env!r}."
         )
     for name in ("eps_init", "eps_end"):
-        value = getattr(config, name)
-        check_positive(name, value, allow_zero=True)
-        if value > 1:
-            raise ConfigError(name, f"must be in [0, 1], got {value!r}.")
+        check_number(name, getattr(config, name), high=1.0, closed="[]")
     check_int("eps_decay_frames", config.eps_decay_frames, 1)
-    check_positive("target_tau", config.target_tau)
-    if config.target_tau > 1:
-        raise ConfigError("target_tau", f"must be in (0, 1], got {config.target_tau}.")
+    check_number("target_tau", config.target_tau, high=1.0, closed="(]")
     check_choice("loss_function", config.loss_function, ("smooth_l1", "l2"))
     check_positive("max_grad_norm", config.max_grad_norm)
 
@@ -176,7 +167,8 @@ def train_dqn(
 
     Keyword Args:
         resume: continue the unfinished run in ``out`` from its last checkpoint
-            (``config`` must be the one in ``out/config.json``).
+            that loads (``config`` must be the one in ``out/config.json``; a
+            damaged newer checkpoint is skipped with a warning).
         stop_after_batches: stop after this many batches of *this call*, as if
             the process were killed there (no checkpoint is written; the run
             stays unfinished), and return ``None``: for tests of resume.
@@ -185,17 +177,9 @@ def train_dqn(
         the final metrics (also in ``out/metrics.json``), or ``None`` when stopped
         by ``stop_after_batches``.
     """
-    check_dqn_config(config)
-    run = RunFolder(out)
-    checkpoint = load_checkpoint(run.open_for_resume()[1]) if resume else None
-    if not resume:
-        run.create(config)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(config.threads)
-    try:
-        return _train(config, run, checkpoint, stop_after_batches)
-    finally:
-        torch.set_num_threads(threads)
+    return train_loop(
+        config, out, build_dqn, resume=resume, stop_after_batches=stop_after_batches
+    )
 
 
 def make_dqn_policy(
@@ -246,12 +230,9 @@ class CellOneHot(nn.Module):
         return nn.functional.one_hot(index, self.size * self.size).to(position.dtype)
 
 
-def _train(config, run, checkpoint, stop_after_batches):
-    seed_everything(config.seed)
+def build_dqn(config: DQNConfig, env: EnvBase) -> Algorithm:
+    """DQN's part of the loop: modules, replay buffer, and the update on a batch."""
     frames_per_batch = batch_frames(config.frames_per_batch, config)
-
-    # The env: sub-envs stepped together; ("next", "reward") is the intrinsic reward.
-    env = make_train_env(config)
     action_spec = env.action_spec_unbatched
 
     # The Q-network and the epsilon-greedy policy.
@@ -268,57 +249,13 @@ def _train(config, run, checkpoint, stop_after_batches):
     target_updater = SoftUpdate(loss_module, tau=config.target_tau)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.lr)
 
-    # The replay buffer (uniform sampling) and the collector.
+    # The replay buffer (uniform sampling).
     buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(config.buffer_size), batch_size=config.batch_size
     )
-    collector = Collector(
-        env,
-        policy,
-        frames_per_batch=frames_per_batch,
-        total_frames=config.frames,
-        auto_register_policy_transforms=False,
-        init_random_frames=config.init_random_frames,
-    )
-    logger = make_logger(config, run)
-    stats = TrainStats(config.env)
-    batches, train_seconds = 0, 0.0
 
-    state_holders = {
-        "policy": policy,
-        "loss": loss_module,
-        "optimizer": optimizer,
-        "buffer": buffer,
-    }
-    if checkpoint is not None:  # every piece of state, the RNGs last
-        batches, train_seconds = restore_training(
-            checkpoint, state_holders, collector, env, logger, stats, run
-        )
-
-    def save_checkpoint(frames: int) -> None:
-        elapsed = train_seconds + time.perf_counter() - start
-        state = training_state(
-            state_holders,
-            collector,
-            env,
-            logger,
-            stats,
-            frames=frames,
-            batches=batches,
-            train_seconds=elapsed,
-        )
-        run.save_checkpoint(state, frames)
-
-    frames = 0 if checkpoint is None else checkpoint["frames"]
-    progress = Progress(config.frames, frames, config.progress_every)
-    start = time.perf_counter()
-    stopped, batches_this_call = False, 0
-    for batch in collector:
-        frames += batch.numel()
-        batches += 1
-        batches_this_call += 1
+    def update(batch, frames: int) -> dict[str, float]:
         buffer.extend(batch.reshape(-1))
-
         # Gradient steps, once the random warm-up frames are in the buffer.
         losses = []
         if frames > config.init_random_frames:
@@ -332,31 +269,20 @@ def _train(config, run, checkpoint, stop_after_batches):
                 target_updater.step()
                 losses.append(loss.detach())
         egreedy.step(batch.numel())
-        collector.update_policy_weights_()
-
         extra = {"train/epsilon": egreedy.eps.item()}
         if losses:
             extra["train/loss"] = torch.stack(losses).mean().item()
-        metrics = stats.log_batch(logger, batch, frames, extra)
-        progress.update(frames, metrics)
+        return extra
 
-        if checkpoint_due(frames, batch.numel(), config):
-            checkpoint_eval(config, policy, logger, frames)
-            save_checkpoint(frames)
-        if stop_after_batches is not None and batches_this_call >= stop_after_batches:
-            stopped = frames < config.frames
-            break
-    progress.close()
-    train_seconds += time.perf_counter() - start
-    collector.shutdown()
-    if stopped:
-        return None
-    return finish_run(
-        config,
-        run,
+    return Algorithm(
         policy,
-        frames=frames,
-        train_seconds=train_seconds,
-        stats=stats,
-        logger=logger,
+        frames_per_batch,
+        update,
+        state={
+            "policy": policy,
+            "loss": loss_module,
+            "optimizer": optimizer,
+            "buffer": buffer,
+        },
+        collector_kwargs={"init_random_frames": config.init_random_frames},
     )

@@ -15,7 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
+from torchrl_maxconddiv.envs import env_facts
 from torchrl_maxconddiv.evaluation import EVAL_GRIDS, kde_grid
+from torchrl_maxconddiv.trainers.logs import read_scalars
+from torchrl_maxconddiv.trainers.run_folder import RunFolder
 
 __all__ = ["kde_extent", "plot_kde", "plot_learning_curves", "plot_states"]
 
@@ -42,14 +45,12 @@ def _pyplot():
 def plot_learning_curves(runs, path: str | os.PathLike) -> Path:
     """Draws ``path`` (PNG) from the CSV logs of one run folder or several.
 
-    ``runs``: a :class:`~torchrl_maxconddiv.trainers.common.RunFolder` or a
+    ``runs``: a :class:`~torchrl_maxconddiv.trainers.run_folder.RunFolder` or a
     list of them (e.g. a MaxCondDiv run and its random baseline), one colour
     each. Left: ``train/visited_cells`` (line) and ``checkpoint/visited_cells``
     (dots) against frames. Right: ``episode/intrinsic_return``, the mean
     cumulative intrinsic reward of the episodes that ended in each batch.
     """
-    from torchrl_maxconddiv.trainers.common import RunFolder, read_scalars
-
     runs = [runs] if isinstance(runs, RunFolder) else list(runs)
     plt = _pyplot()
     fig, (left, right) = plt.subplots(1, 2, figsize=(10, 3.6))
@@ -123,16 +124,12 @@ def plot_states(
     return path
 
 
-#: Envs whose KDE heatmap spans the whole evaluation grid; the MuJoCo grids are
-#: far wider than what short runs reach, so their heatmaps span the data.
-_GRID_EXTENT = ("maze", "open_grid", "mountaincar")
-
-
 def kde_extent(env_name: str, points: np.ndarray) -> tuple[tuple, tuple]:
     """``(lows, highs)`` of an env's heatmap: the grid's range (maze, open grid,
     MountainCar) or the points' range padded by 10 % on each side (MuJoCo)."""
     grid = EVAL_GRIDS[env_name]
-    if env_name in _GRID_EXTENT:
+    # the MuJoCo grids are far wider than what short runs reach
+    if env_facts(env_name).discrete:
         return tuple(grid.lows), tuple(grid.highs)
     lo, hi = points.min(axis=0), points.max(axis=0)
     pad = np.maximum(0.1 * (hi - lo), 1e-3)
@@ -162,7 +159,7 @@ def plot_kde(
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(4.8, 4))
     xlabel, ylabel = _AXES.get(env_name, ("state[0]", "state[1]"))
-    if env_name in ("maze", "open_grid"):  # rows down, columns across
+    if env_facts(env_name).grid_cells:  # rows down, columns across
         image = ax.pcolormesh(ys, xs, density, cmap="viridis", shading="auto")
         ax.invert_yaxis()
         ax.set_aspect("equal")

@@ -26,14 +26,12 @@ Examples:
 from __future__ import annotations
 
 import os
-import time
 from dataclasses import dataclass
 from typing import Any
 
 import torch
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
-from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import SamplerWithoutReplacement
 from torchrl.envs import EnvBase
@@ -41,28 +39,26 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from torchrl_maxconddiv.trainers.common import (
+from torchrl_maxconddiv.trainers.config import (
     ConfigError,
-    Progress,
     RunConfig,
-    RunFolder,
-    TrainStats,
+    check_bool,
     check_config,
     check_int,
+    check_number,
     check_positive,
-    checkpoint_due,
-    checkpoint_eval,
-    finish_run,
-    load_checkpoint,
-    make_logger,
-    make_train_env,
-    policy_in_key,
-    restore_training,
-    seed_everything,
-    training_state,
+    check_trainer_env,
 )
+from torchrl_maxconddiv.trainers.loop import Algorithm, train_loop
+from torchrl_maxconddiv.trainers.train_env import policy_in_key
 
-__all__ = ["PPOConfig", "check_ppo_config", "make_ppo_modules", "train_ppo"]
+__all__ = [
+    "PPOConfig",
+    "build_ppo",
+    "check_ppo_config",
+    "make_ppo_modules",
+    "train_ppo",
+]
 
 
 @dataclass
@@ -114,6 +110,9 @@ class PPOConfig(RunConfig):
     def resolved(self) -> dict[str, Any]:
         return {"frames_per_batch": self.frames_per_batch}
 
+    def check(self) -> None:
+        check_ppo_config(self)
+
     @property
     def frames_per_batch(self) -> int:
         """``traj_length * num_envs``, capped at the budget."""
@@ -124,12 +123,9 @@ class PPOConfig(RunConfig):
 def check_ppo_config(config: PPOConfig) -> None:
     """Validates a :class:`PPOConfig`; raises ``ConfigError`` naming the field."""
     check_config(config)
-    if config.env not in ("hopper", "halfcheetah", "ant"):
-        raise ConfigError(
-            "env",
-            f"this PPO is for the continuous envs: {config.env!r} is discrete "
-            "(use DQN).",
-        )
+    check_trainer_env(config, "ppo")
+    if config.method == "random":
+        raise ConfigError("method", "'random' is RandomConfig's, not PPO's.")
     check_int("traj_length", config.traj_length, 1)
     check_int("minibatch_size", config.minibatch_size, 1)
     check_int("num_epochs", config.num_epochs, 1)
@@ -138,15 +134,8 @@ def check_ppo_config(config: PPOConfig) -> None:
     for name in ("entropy_coef", "critic_coef"):
         check_positive(name, getattr(config, name), allow_zero=True)
     for name in ("gamma", "lmbda"):
-        value = getattr(config, name)
-        check_positive(name, value)
-        if value > 1:
-            raise ConfigError(name, f"must be in (0, 1], got {value!r}.")
-    if not isinstance(config.normalize_advantage, bool):
-        raise ConfigError(
-            "normalize_advantage",
-            f"must be true or false, got {config.normalize_advantage!r}.",
-        )
+        check_number(name, getattr(config, name), high=1.0, closed="(]")
+    check_bool("normalize_advantage", config.normalize_advantage)
     check_int("hidden", config.hidden, 1)
     check_int("num_layers", config.num_layers, 1)
 
@@ -159,17 +148,9 @@ def train_ppo(
     stop_after_batches: int | None = None,
 ) -> dict[str, Any] | None:
     """Trains PPO on the intrinsic reward; arguments and result as ``train_dqn``."""
-    check_ppo_config(config)
-    run = RunFolder(out)
-    checkpoint = load_checkpoint(run.open_for_resume()[1]) if resume else None
-    if not resume:
-        run.create(config)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(config.threads)
-    try:
-        return _train(config, run, checkpoint, stop_after_batches)
-    finally:
-        torch.set_num_threads(threads)
+    return train_loop(
+        config, out, build_ppo, resume=resume, stop_after_batches=stop_after_batches
+    )
 
 
 def _mlp(in_features: int, out_features: int, config: PPOConfig) -> MLP:
@@ -212,11 +193,8 @@ def make_ppo_modules(
     return policy, value
 
 
-def _train(config, run, checkpoint, stop_after_batches):
-    seed_everything(config.seed)
-
-    # The env: sub-envs stepped together; ("next", "reward") is the intrinsic reward.
-    env = make_train_env(config)
+def build_ppo(config: PPOConfig, env: EnvBase) -> Algorithm:
+    """PPO's part of the loop: actor, critic, GAE, the loss, the update on a batch."""
     # The actor: a TanhNormal in the action box; the critic: a state value.
     policy, value = make_ppo_modules(config, env)
 
@@ -243,51 +221,8 @@ def _train(config, run, checkpoint, stop_after_batches):
         sampler=SamplerWithoutReplacement(),
         batch_size=config.minibatch_size,
     )
-    collector = Collector(
-        env,
-        policy,
-        frames_per_batch=frames_per_batch,
-        total_frames=config.frames,
-        auto_register_policy_transforms=False,
-    )
-    logger = make_logger(config, run)
-    stats = TrainStats(config.env)
-    batches, train_seconds = 0, 0.0
 
-    state_holders = {
-        "policy": policy,
-        "value": value,
-        "optimizer": optimizer,
-        "buffer": buffer,
-    }
-    if checkpoint is not None:  # every piece of state, the RNGs last
-        batches, train_seconds = restore_training(
-            checkpoint, state_holders, collector, env, logger, stats, run
-        )
-
-    def save_checkpoint(frames: int) -> None:
-        elapsed = train_seconds + time.perf_counter() - start
-        state = training_state(
-            state_holders,
-            collector,
-            env,
-            logger,
-            stats,
-            frames=frames,
-            batches=batches,
-            train_seconds=elapsed,
-        )
-        run.save_checkpoint(state, frames)
-
-    frames = 0 if checkpoint is None else checkpoint["frames"]
-    progress = Progress(config.frames, frames, config.progress_every)
-    start = time.perf_counter()
-    stopped, batches_this_call = False, 0
-    for batch in collector:
-        frames += batch.numel()
-        batches += 1
-        batches_this_call += 1
-
+    def update(batch, frames: int) -> dict[str, float]:
         # Epochs of minibatch steps; advantages recomputed before each epoch.
         logs = []
         for _ in range(config.num_epochs):
@@ -304,34 +239,21 @@ def _train(config, run, checkpoint, stop_after_batches):
                 nn.utils.clip_grad_norm_(loss_module.parameters(), config.max_grad_norm)
                 optimizer.step()
                 logs.append(out.select(*_LOGGED, strict=False).detach())
-        collector.update_policy_weights_()
-
-        extra = {
+        return {
             f"train/{key}": torch.stack([log[key] for log in logs]).mean().item()
             for key in logs[0].keys()
         }
-        metrics = stats.log_batch(logger, batch, frames, extra)
-        progress.update(frames, metrics)
 
-        if checkpoint_due(frames, batch.numel(), config):
-            checkpoint_eval(config, policy, logger, frames)
-            save_checkpoint(frames)
-        if stop_after_batches is not None and batches_this_call >= stop_after_batches:
-            stopped = frames < config.frames
-            break
-    progress.close()
-    train_seconds += time.perf_counter() - start
-    collector.shutdown()
-    if stopped:
-        return None
-    return finish_run(
-        config,
-        run,
+    return Algorithm(
         policy,
-        frames=frames,
-        train_seconds=train_seconds,
-        stats=stats,
-        logger=logger,
+        frames_per_batch,
+        update,
+        state={
+            "policy": policy,
+            "value": value,
+            "optimizer": optimizer,
+            "buffer": buffer,
+        },
     )
 
 

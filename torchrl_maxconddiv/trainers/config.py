@@ -1,0 +1,278 @@
+"""The options of a run (:class:`RunConfig`) and the one set of checks on them.
+
+Every trainer's config (``DQNConfig``, ``PPOConfig``, ``RandomConfig``) extends
+:class:`RunConfig`; each check raises :class:`ConfigError` naming the field, so
+the command line can name the option. ``docs/training.md`` lists every option.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from torchrl_maxconddiv.envs import ENV_NAMES, env_facts, paper_ccsd
+
+__all__ = [
+    "LOGGERS",
+    "METHODS",
+    "ConfigError",
+    "RunConfig",
+    "batch_frames",
+    "check_bool",
+    "check_choice",
+    "check_config",
+    "check_int",
+    "check_number",
+    "check_positive",
+]
+
+LOGGERS = ("csv", "tensorboard", "wandb")
+#: The intrinsic rewards a run can train on (``--method``), and ``"random"``.
+METHODS = ("maxconddiv", "maxjdiv", "re3", "rise", "icm", "rnd", "random")
+
+
+class ConfigError(ValueError):
+    """A bad config value; ``field`` names the option."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.reason = message
+
+
+# --------------------------------------------------------------- the checks
+def _is_int(value: Any) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def check_int(field: str, value: Any, low: int) -> None:
+    """Raises :class:`ConfigError` unless ``value`` is an int ``>= low``."""
+    if not _is_int(value) or value < low:
+        raise ConfigError(field, f"must be an integer >= {low}, got {value!r}.")
+
+
+def check_number(
+    field: str,
+    value: Any,
+    *,
+    low: float = 0.0,
+    high: float = math.inf,
+    closed: str = "()",
+) -> None:
+    """Raises :class:`ConfigError` unless ``value`` is a finite number in range.
+
+    ``closed`` says which ends belong to the interval: ``"()"`` (the default,
+    both open), ``"[)"``, ``"(]"`` or ``"[]"``.
+    """
+    ok = isinstance(value, (int, float, np.floating)) and not isinstance(value, bool)
+    if ok:
+        above = value >= low if closed[0] == "[" else value > low
+        below = value <= high if closed[1] == "]" else value < high
+        ok = math.isfinite(value) and above and below
+    if not ok:
+        if high == math.inf:
+            bound = f">= {low:g}" if closed[0] == "[" else f"> {low:g}"
+            raise ConfigError(field, f"must be a finite number {bound}, got {value!r}.")
+        interval = f"{closed[0]}{low:g}, {high:g}{closed[1]}"
+        raise ConfigError(field, f"must be in {interval}, got {value!r}.")
+
+
+def check_positive(field: str, value: Any, *, allow_zero: bool = False) -> None:
+    """Raises :class:`ConfigError` unless ``value`` is a finite number > 0
+    (``>= 0`` with ``allow_zero``)."""
+    check_number(field, value, closed="[)" if allow_zero else "()")
+
+
+def check_choice(field: str, value: Any, choices: Sequence[str]) -> None:
+    """Raises :class:`ConfigError` unless ``value`` is one of ``choices``."""
+    if value not in choices:
+        raise ConfigError(
+            field, f"must be one of {', '.join(map(str, choices))}, got {value!r}."
+        )
+
+
+def check_bool(field: str, value: Any) -> None:
+    """Raises :class:`ConfigError` unless ``value`` is ``True`` or ``False``."""
+    if not isinstance(value, bool):
+        raise ConfigError(field, f"must be true or false, got {value!r}.")
+
+
+# --------------------------------------------------------------- the config
+@dataclass
+class RunConfig:
+    """The options of a run that do not depend on the algorithm.
+
+    Every trainer's config (``DQNConfig``, ``PPOConfig``, ``RandomConfig``)
+    extends this one; ``docs/training.md`` lists them all.
+    """
+
+    #: Env name of :func:`torchrl_maxconddiv.envs.make_env`.
+    env: str = "mountaincar"
+    #: Frames (env steps, summed over the ``num_envs`` sub-envs) to collect;
+    #: rounded up to whole batches.
+    frames: int = 20_000
+    #: Sub-envs stepped together (``frames_per_batch`` counts all of them).
+    num_envs: int = 4
+    #: ``"serial"`` (:class:`~torchrl.envs.SerialEnv`, one process: faster on 2
+    #: cores) or ``"parallel"`` (:class:`~torchrl.envs.ParallelEnv`, one process
+    #: per sub-env). Both resume exactly (see ``docs/training.md``).
+    env_backend: Literal["serial", "parallel"] = "serial"
+    #: Seeds torch, numpy, ``random`` and the envs: sub-env 0 gets ``seed``,
+    #: sub-env ``i + 1`` the seed TorchRL's ``set_seed`` chain derives from
+    #: sub-env ``i``'s (``torchrl._utils.seed_generator``, not ``seed + i``);
+    #: the evaluation env gets ``seed + 10_000``.
+    seed: int = 0
+    #: The intrinsic reward trained on (``--method``): ``"maxconddiv"``,
+    #: ``"maxjdiv"``, ``"re3"``, ``"rise"``, ``"icm"``, ``"rnd"`` (see
+    #: ``docs/training.md``); ``RandomConfig``'s is ``"random"``.
+    method: str = "maxconddiv"
+    #: Half window of the CCSD estimate (maxconddiv, maxjdiv); ``None``: the
+    #: paper's Table 2 value.
+    tau: int | None = None
+    #: Kernel width of the CCSD estimate (maxconddiv, maxjdiv); ``None``: the
+    #: paper's Table 2 value.
+    sigma: float | None = None
+    #: re3, rise: the ``k`` of the k-NN distance.
+    knn_k: int = 3
+    #: re3, rise: states each env's k-NN memory keeps.
+    knn_memory: int = 1000
+    #: rise: the Rényi order ``alpha`` (``> 0``, ``!= 1``).
+    rise_alpha: float = 0.5
+    #: icm, rnd: hidden width of the reward's networks.
+    reward_hidden: int = 256
+    #: icm, rnd: feature size of the reward's networks.
+    reward_features: int = 64
+    #: icm, rnd: Adam learning rate of the reward's own optimiser.
+    reward_lr: float = 1e-3
+    #: icm: the reward scale ``eta``.
+    icm_eta: float = 1.0
+    #: icm: the forward loss's weight ``beta`` in ``(0, 1)``.
+    icm_beta: float = 0.2
+    #: rnd: the share of each batch ``RNDLoss`` trains on, in ``(0, 1]``.
+    rnd_update_fraction: float = 0.25
+    #: The paper's observation noise: states (and continuous actions) rounded to
+    #: two decimals, before the intrinsic reward sees them.
+    rounding: bool = True
+    #: A checkpoint at the first batch boundary after every multiple of this
+    #: many frames (and one at the end of training).
+    checkpoint_every: int = 5_000
+    #: Steps of the final evaluation (the trained policy, ignoring ``done``).
+    eval_steps: int = 10_000
+    #: Steps of the small evaluation run at every checkpoint (0: none); logged
+    #: as ``checkpoint/visited_cells`` etc.
+    checkpoint_eval_steps: int = 1_000
+    #: How the policy acts at evaluation: ``"random"`` samples as in training
+    #: (DQN: epsilon-greedy at its current epsilon; PPO: sampled actions),
+    #: ``"deterministic"`` acts greedily (DQN) or with the distribution's mode.
+    eval_exploration: Literal["random", "deterministic"] = "random"
+    #: ``"csv"`` (TorchRL's ``CSVLogger``, always available), ``"tensorboard"``
+    #: or ``"wandb"`` (when installed).
+    logger: Literal["csv", "tensorboard", "wandb"] = "csv"
+    #: Batches between two progress lines when tqdm is not installed (0: quiet).
+    progress_every: int = 20
+    #: ``torch.set_num_threads`` during the run: the per-step tensors are tiny,
+    #: and extra threads slow them down on a busy machine.
+    threads: int = 1
+
+    @property
+    def algorithm(self) -> str:
+        """The trainer's name, written in ``config.json``."""
+        raise NotImplementedError
+
+    def ccsd(self) -> tuple[float, int]:
+        """The ``(sigma, tau)`` used: the given ones, else the paper's."""
+        sigma, tau = paper_ccsd(self.env)
+        return (
+            sigma if self.sigma is None else float(self.sigma),
+            tau if self.tau is None else int(self.tau),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """The config as plain JSON values, with what it resolves to."""
+        sigma, tau = self.ccsd()
+        return {
+            "algorithm": self.algorithm,
+            "method": self.method,
+            "config": dataclasses.asdict(self),
+            "resolved": {"tau": tau, "sigma": sigma, **self.resolved()},
+        }
+
+    def resolved(self) -> dict[str, Any]:
+        """Derived values the trainer uses (e.g. the effective batch size)."""
+        return {}
+
+    def check(self) -> None:
+        """Validates every option; raises :class:`ConfigError` naming the field."""
+        check_config(self)
+
+
+def check_config(config: RunConfig) -> None:
+    """Validates the shared options; raises :class:`ConfigError` naming the field."""
+    check_choice("env", config.env, ENV_NAMES)
+    check_int("frames", config.frames, 1)
+    check_int("num_envs", config.num_envs, 1)
+    check_choice("env_backend", config.env_backend, ("serial", "parallel"))
+    check_int("seed", config.seed, 0)
+    check_choice("method", config.method, METHODS)
+    if config.tau is not None:
+        check_int("tau", config.tau, 1)
+    if config.sigma is not None:
+        check_positive("sigma", config.sigma)
+    check_int("knn_k", config.knn_k, 1)
+    check_int("knn_memory", config.knn_memory, 1)
+    check_positive("rise_alpha", config.rise_alpha)
+    if config.rise_alpha == 1:
+        raise ConfigError("rise_alpha", "must be != 1 (Rényi order), got 1.")
+    check_int("reward_hidden", config.reward_hidden, 1)
+    check_int("reward_features", config.reward_features, 1)
+    check_positive("reward_lr", config.reward_lr)
+    check_positive("icm_eta", config.icm_eta)
+    check_number("icm_beta", config.icm_beta, high=1.0)
+    check_number(
+        "rnd_update_fraction", config.rnd_update_fraction, high=1.0, closed="(]"
+    )
+    check_bool("rounding", config.rounding)
+    check_int("checkpoint_every", config.checkpoint_every, 1)
+    check_int("eval_steps", config.eval_steps, 1)
+    check_int("checkpoint_eval_steps", config.checkpoint_eval_steps, 0)
+    check_choice(
+        "eval_exploration", config.eval_exploration, ("random", "deterministic")
+    )
+    check_choice("logger", config.logger, LOGGERS)
+    check_int("progress_every", config.progress_every, 0)
+    check_int("threads", config.threads, 1)
+    if config.logger == "tensorboard" and not _installed("tensorboard"):
+        raise ConfigError("logger", "tensorboard is not installed.")
+    if config.logger == "wandb" and not _installed("wandb"):
+        raise ConfigError("logger", "wandb is not installed.")
+
+
+def check_trainer_env(config: RunConfig, trainer: str) -> None:
+    """Raises :class:`ConfigError` (``env``) unless ``trainer`` serves the env."""
+    facts = env_facts(config.env)
+    if facts.trainer == trainer:
+        return
+    if trainer == "dqn":
+        message = f"DQN needs discrete actions: {config.env!r} is continuous."
+    else:
+        message = (
+            f"this PPO is for the continuous envs: {config.env!r} is discrete "
+            "(use DQN)."
+        )
+    raise ConfigError("env", message)
+
+
+def _installed(module: str) -> bool:
+    return importlib.util.find_spec(module) is not None
+
+
+def batch_frames(per_batch: int, config: RunConfig) -> int:
+    """``per_batch`` capped at the budget, as a multiple of ``num_envs``."""
+    budget = math.ceil(config.frames / config.num_envs) * config.num_envs
+    return min(per_batch, budget)

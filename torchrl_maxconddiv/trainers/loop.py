@@ -1,0 +1,275 @@
+"""The one training loop: set-up, resume, checkpoints, logs, evaluation, finish.
+
+:func:`train_loop` runs every trainer. What differs between DQN, PPO and the
+random baseline is an :class:`Algorithm`, built by the trainer's ``build``
+function on the run's env: the policy the collector runs, the state its
+checkpoints keep, and ``update``, called on every collected batch. The run's
+intrinsic reward (:func:`~torchrl_maxconddiv.trainers.rewards.make_reward`)
+is built here, and its learned part, if any, is trained here on every batch,
+its parameters and optimiser in the checkpoints. The loop reads top to bottom::
+
+    seed, reward, env, algorithm, collector, logger   (resume: load everything)
+    for batch in collector:
+        reward.update(batch); algorithm.update(batch)  # learn
+        log; checkpoint (with a small evaluation) when due
+    final evaluation, figures, metrics.json
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.envs import EnvBase
+
+from torchrl_maxconddiv.trainers.config import RunConfig
+from torchrl_maxconddiv.trainers.evaluate import checkpoint_eval, finish_run
+from torchrl_maxconddiv.trainers.logs import (
+    Progress,
+    TrainStats,
+    make_logger,
+    restore_logger,
+)
+from torchrl_maxconddiv.trainers.resume import (
+    load_rng_state,
+    restore_collector,
+    rng_state,
+    seed_everything,
+    snapshot_collector,
+)
+from torchrl_maxconddiv.trainers.rewards import make_reward
+from torchrl_maxconddiv.trainers.run_folder import CHECKPOINT_VERSION, RunFolder
+from torchrl_maxconddiv.trainers.train_env import (
+    make_probe_env,
+    make_train_env,
+    random_policy,
+)
+
+__all__ = [
+    "Algorithm",
+    "checkpoint_due",
+    "restore_training",
+    "train_loop",
+    "training_state",
+]
+
+
+@dataclass
+class Algorithm:
+    """What a trainer plugs into :func:`train_loop`.
+
+    Attributes:
+        policy: the module the collector runs and the evaluation evaluates;
+            ``None``: uniform random actions.
+        frames_per_batch (int): frames of one collected batch (all sub-envs).
+        update: ``update(batch, frames) -> metrics``: learn from the batch
+            just collected (``frames``: the count including it); the returned
+            metrics are logged with the batch's. ``None``: nothing learns. The
+            loop then gives the collector the policy's new weights.
+        state (dict): checkpoint key -> object with ``state_dict`` /
+            ``load_state_dict`` (networks, loss, optimiser, replay buffer).
+        collector_kwargs (dict): more options of
+            :class:`~torchrl.collectors.Collector` (``init_random_frames``).
+    """
+
+    policy: Callable | None
+    frames_per_batch: int
+    update: Callable[[TensorDictBase, int], Mapping[str, float]] | None = None
+    state: dict[str, Any] = field(default_factory=dict)
+    collector_kwargs: dict[str, Any] = field(default_factory=dict)
+
+
+def train_loop(
+    config: RunConfig,
+    out: str | os.PathLike,
+    build: Callable[[RunConfig, EnvBase], Algorithm],
+    *,
+    resume: bool = False,
+    stop_after_batches: int | None = None,
+) -> dict[str, Any] | None:
+    """Trains ``build``'s algorithm on the intrinsic reward, evaluates, writes ``out``.
+
+    Args:
+        config: the run's options (validated first: nothing is written for a
+            bad one).
+        out: the run folder (created; it must be new or empty unless ``resume``).
+        build: ``build(config, env) -> Algorithm``, called once the env exists.
+
+    Keyword Args:
+        resume: continue the unfinished run in ``out`` from its newest
+            checkpoint that loads (``config`` must be the one in
+            ``out/config.json``); a damaged newer one is skipped with a warning.
+        stop_after_batches: stop after this many batches of *this call*, as if
+            the process were killed there (no checkpoint is written; the run
+            stays unfinished), and return ``None``: for tests of resume.
+
+    Returns:
+        the final metrics (also in ``out/metrics.json``), or ``None`` when stopped
+        by ``stop_after_batches``.
+    """
+    config.check()
+    run = RunFolder(out)
+    checkpoint = None
+    if resume:
+        run.open_for_resume()
+        checkpoint = run.load_latest_checkpoint()
+    else:
+        run.create(config)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        return _loop(config, run, build, checkpoint, stop_after_batches)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _loop(config, run, build, checkpoint, stop_after_batches):
+    seed_everything(config.seed)
+
+    # The env: sub-envs stepped together; ("next", "reward") is the intrinsic
+    # reward, whose learned part (ICM, RND) has its own loss and optimiser.
+    probe = make_probe_env(config)
+    reward = make_reward(config, probe)
+    probe.close()
+    env = make_train_env(config, reward.transform)
+
+    # The algorithm's modules, then the collector that runs its policy.
+    algorithm = build(config, env)
+    policy = algorithm.policy
+    collector = Collector(
+        env,
+        random_policy(env) if policy is None else policy,
+        frames_per_batch=algorithm.frames_per_batch,
+        total_frames=config.frames,
+        auto_register_policy_transforms=False,
+        **algorithm.collector_kwargs,
+    )
+    logger = make_logger(config, run)
+    stats = TrainStats(config.env)
+    state_holders = dict(algorithm.state)
+    if reward.loss is not None:
+        state_holders["reward"] = reward
+
+    batches, train_seconds, frames = 0, 0.0, 0
+    if checkpoint is not None:  # every piece of state, the RNGs last
+        batches, train_seconds = restore_training(
+            checkpoint, state_holders, collector, env, logger, stats, run
+        )
+        frames = checkpoint["frames"]
+
+    def save_checkpoint(frames: int) -> None:
+        elapsed = train_seconds + time.perf_counter() - start
+        state = training_state(
+            state_holders,
+            collector,
+            env,
+            logger,
+            stats,
+            frames=frames,
+            batches=batches,
+            train_seconds=elapsed,
+        )
+        run.save_checkpoint(state, frames)
+
+    progress = Progress(config.frames, frames, config.progress_every)
+    start = time.perf_counter()
+    stopped, batches_this_call = False, 0
+    for batch in collector:
+        frames += batch.numel()
+        batches += 1
+        batches_this_call += 1
+
+        # Learn: the reward's own networks, then the agent.
+        extra = dict(reward.update(batch))
+        if algorithm.update is not None:
+            extra = {**algorithm.update(batch, frames), **extra}
+        if policy is not None:
+            collector.update_policy_weights_()
+        metrics = stats.log_batch(logger, batch, frames, extra)
+        progress.update(frames, metrics)
+
+        if checkpoint_due(frames, batch.numel(), config):
+            checkpoint_eval(config, policy, logger, frames)
+            save_checkpoint(frames)
+        if stop_after_batches is not None and batches_this_call >= stop_after_batches:
+            stopped = frames < config.frames
+            break
+    progress.close()
+    train_seconds += time.perf_counter() - start
+    collector.shutdown()
+    if stopped:
+        return None
+    return finish_run(
+        config,
+        run,
+        policy,
+        frames=frames,
+        train_seconds=train_seconds,
+        stats=stats,
+        logger=logger,
+    )
+
+
+def restore_training(
+    checkpoint: Mapping[str, Any],
+    modules: Mapping[str, Any],
+    collector: Any,
+    env: EnvBase,
+    logger: Any,
+    stats: Any,
+    run: RunFolder,
+) -> tuple[int, float]:
+    """Loads a checkpoint of :func:`training_state`; the RNGs last.
+
+    ``modules`` maps checkpoint keys to the trainer's own state holders
+    (networks, loss, optimiser, replay buffer). Returns ``(batches,
+    train_seconds)``.
+    """
+    for name, module in modules.items():
+        module.load_state_dict(checkpoint[name])
+    restore_collector(collector, env, checkpoint["collector"])
+    restore_logger(logger, checkpoint["logger"], run)
+    stats.load_state_dict(checkpoint["stats"])
+    load_rng_state(checkpoint["rng"])
+    return checkpoint["batches"], checkpoint["train_seconds"]
+
+
+def training_state(
+    modules: Mapping[str, Any],
+    collector: Any,
+    env: EnvBase,
+    logger: Any,
+    stats: Any,
+    *,
+    frames: int,
+    batches: int,
+    train_seconds: float,
+) -> dict[str, Any]:
+    """Everything a run needs to continue identically, at a batch boundary."""
+    return {
+        "version": CHECKPOINT_VERSION,
+        "frames": frames,
+        "batches": batches,
+        "train_seconds": train_seconds,
+        **{name: module.state_dict() for name, module in modules.items()},
+        "collector": snapshot_collector(collector, env),
+        "logger": logger.state_dict(),
+        "stats": stats.state_dict(),
+        "rng": rng_state(),
+    }
+
+
+def checkpoint_due(frames: int, batch_frames: int, config: RunConfig) -> bool:
+    """Whether the batch that brought the count to ``frames`` ends on a checkpoint.
+
+    True at the first batch boundary at or after every multiple of
+    ``config.checkpoint_every``, and at the end of training.
+    """
+    every = config.checkpoint_every
+    return frames >= config.frames or frames // every > (frames - batch_frames) // every

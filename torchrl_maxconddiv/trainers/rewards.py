@@ -1,0 +1,173 @@
+"""The intrinsic reward of each ``--method``: its transform and its learned part.
+
+:func:`make_reward` builds, for a run's config, the reward transform that goes
+into the training env (every one on the package's reward contract,
+``replace_reward=True``) and, for the rewards that learn (ICM, RND), the
+TorchRL :class:`~torchrl.objectives.LossModule` that trains them and its own
+optimiser: :class:`IntrinsicReward`. The training loop calls
+:meth:`IntrinsicReward.update` on every collected batch and keeps
+:meth:`~IntrinsicReward.state_dict` in its checkpoints. A new reward is one more
+entry in :data:`REWARDS`.
+
+Examples:
+    >>> from torchrl_maxconddiv.trainers import default_config
+    >>> from torchrl_maxconddiv.trainers.train_env import make_probe_env
+    >>> config = default_config("mountaincar", "icm", reward_hidden=8)
+    >>> reward = make_reward(config, make_probe_env(config))
+    >>> type(reward.transform).__name__, type(reward.loss).__name__
+    ('ICMTransform', 'ICMLoss')
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.envs import EnvBase, Transform
+from torchrl.objectives import LossModule
+
+from torchrl_maxconddiv.envs import env_facts
+from torchrl_maxconddiv.icm import ICMLoss, ICMModule, ICMTransform
+from torchrl_maxconddiv.knn_rewards import RE3Transform, RISETransform
+from torchrl_maxconddiv.rnd import make_rnd
+from torchrl_maxconddiv.trainers.config import RunConfig
+from torchrl_maxconddiv.transforms import MaxCondDivTransform
+
+__all__ = ["REWARDS", "IntrinsicReward", "make_reward"]
+
+
+@dataclass
+class IntrinsicReward:
+    """A run's intrinsic reward: the env transform and, if it learns, its loss.
+
+    Attributes:
+        transform (Transform): appended to the training env; writes
+            ``("next", "intrinsic_reward")`` and (``replace_reward``) the reward.
+        loss (LossModule, optional): trains the reward's networks on collected
+            batches; its ``loss_*`` outputs are summed. ``None``: nothing learns.
+        optimizer (torch.optim.Optimizer, optional): ``loss``'s own Adam.
+    """
+
+    transform: Transform
+    loss: LossModule | None = None
+    optimizer: torch.optim.Optimizer | None = None
+
+    def update(self, batch: TensorDictBase) -> dict[str, float]:
+        """One gradient step of ``loss`` on the batch (flattened); its metrics."""
+        if self.loss is None:
+            return {}
+        out = self.loss(batch.reshape(-1))
+        losses = {k: out[k] for k in out.keys() if k.startswith("loss")}
+        total = sum(losses.values())
+        self.optimizer.zero_grad()
+        total.backward()
+        self.optimizer.step()
+        metrics = {f"train/reward_{k}": v.item() for k, v in losses.items()}
+        metrics["train/reward_loss"] = total.item()
+        return metrics
+
+    def state_dict(self) -> dict[str, Any]:
+        """The loss's parameters and the optimiser's state (empty without loss)."""
+        if self.loss is None:
+            return {}
+        return {
+            "loss": self.loss.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        if self.loss is not None:
+            self.loss.load_state_dict(state["loss"])
+            self.optimizer.load_state_dict(state["optimizer"])
+
+
+def _dims(probe: EnvBase) -> tuple[int, int]:
+    return (
+        probe.observation_spec["observation"].shape[-1],
+        probe.action_spec.shape[-1],
+    )
+
+
+def _maxconddiv(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
+    sigma, tau = config.ccsd()
+    return IntrinsicReward(MaxCondDivTransform(tau, sigma, replace_reward=True))
+
+
+def _maxjdiv(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
+    sigma, tau = config.ccsd()
+    transform = MaxCondDivTransform(
+        tau, sigma, replace_reward=True, divergence="joint", method="exact"
+    )
+    return IntrinsicReward(transform)
+
+
+def _knn_options(config: RunConfig) -> dict[str, Any]:
+    return {
+        "memory_size": config.knn_memory,
+        "hidden": config.reward_hidden,
+        "seed": config.seed,
+        "replace_reward": True,
+    }
+
+
+def _re3(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
+    return IntrinsicReward(RE3Transform(config.knn_k, **_knn_options(config)))
+
+
+def _rise(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
+    transform = RISETransform(
+        config.knn_k, alpha=config.rise_alpha, **_knn_options(config)
+    )
+    return IntrinsicReward(transform)
+
+
+def _adam(loss: nn.Module, config: RunConfig) -> torch.optim.Adam:
+    return torch.optim.Adam(loss.parameters(), lr=config.reward_lr)
+
+
+def _icm(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
+    obs_dim, act_dim = _dims(probe)
+    icm = ICMModule(
+        obs_dim,
+        act_dim,
+        discrete=env_facts(config.env).discrete,
+        feature_dim=config.reward_features,
+        hidden=config.reward_hidden,
+    )
+    transform = ICMTransform(icm, eta=config.icm_eta, replace_reward=True)
+    loss = ICMLoss(icm, beta=config.icm_beta)
+    return IntrinsicReward(transform, loss, _adam(loss, config))
+
+
+def _rnd(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
+    obs_dim, _ = _dims(probe)
+    transform, loss = make_rnd(
+        obs_dim,
+        hidden=config.reward_hidden,
+        feature_dim=config.reward_features,
+        update_fraction=config.rnd_update_fraction,
+        replace_reward=True,
+    )
+    return IntrinsicReward(transform, loss, _adam(loss, config))
+
+
+#: ``--method`` name -> builder ``(config, probe env) -> IntrinsicReward``.
+#: ``"random"`` runs the random baseline with MaxCondDiv's reward logged.
+REWARDS: dict[str, Callable[[RunConfig, EnvBase], IntrinsicReward]] = {
+    "maxconddiv": _maxconddiv,
+    "maxjdiv": _maxjdiv,
+    "re3": _re3,
+    "rise": _rise,
+    "icm": _icm,
+    "rnd": _rnd,
+    "random": _maxconddiv,
+}
+
+
+def make_reward(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
+    """The :class:`IntrinsicReward` of ``config.method``, sized on ``probe``."""
+    return REWARDS[config.method](config, probe)

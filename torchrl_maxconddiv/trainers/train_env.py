@@ -1,0 +1,218 @@
+"""The envs of a run: the batched training env with its intrinsic reward, and the
+evaluation env.
+
+The training env (:func:`make_train_env`) is one batched env::
+
+    TransformedEnv(
+        SerialEnv | ParallelEnv(num_envs, ResumableEnv(make_env(name, rounding=False,
+                                                                maxconddiv=False))),
+        Compose(RoundTransform(2), <the intrinsic reward, replace_reward=True>,
+                RewardSum, StepCounter, ObservationNorm),
+    )
+
+which computes what ``make_env(name)`` computes for each sub-env (rounding, then
+the reward on the rounded values), with one batched reward update for all
+sub-envs instead of one per sub-env. The reward is ``config.method``'s
+(:func:`~torchrl_maxconddiv.trainers.rewards.make_reward`).
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import gymnasium as gym
+import torch
+from torchrl.data import Bounded, OneHot
+from torchrl.envs import (
+    Compose,
+    EnvBase,
+    ObservationNorm,
+    ParallelEnv,
+    RewardSum,
+    SerialEnv,
+    StepCounter,
+    Transform,
+    TransformedEnv,
+)
+from torchrl.envs.utils import RandomPolicy
+
+from torchrl_maxconddiv.envs import env_facts, make_env
+from torchrl_maxconddiv.trainers.config import RunConfig
+from torchrl_maxconddiv.trainers.resume import gym_env_state, load_gym_env_state
+from torchrl_maxconddiv.trainers.rewards import make_reward
+from torchrl_maxconddiv.transforms import RoundTransform
+
+__all__ = [
+    "ResumableEnv",
+    "make_eval_env",
+    "make_probe_env",
+    "make_train_env",
+    "policy_in_key",
+    "random_policy",
+]
+
+
+class ResumableEnv(TransformedEnv):
+    """``make_env(name, **kwargs)`` whose whole state can be read and written.
+
+    A sub-env of the run's batched env. Its two methods reach the gymnasium env
+    inside, also from a :class:`~torchrl.envs.ParallelEnv` worker (TorchRL
+    dispatches unknown methods of a batched env to its sub-envs):
+    ``env.get_exact_state()`` returns one state per sub-env, and
+    ``env.set_exact_state(states)`` gives sub-env ``index`` its own.
+
+    Args:
+        name: an env name of :func:`~torchrl_maxconddiv.envs.make_env`.
+        index: this sub-env's position in the batch.
+        **kwargs: passed to ``make_env``.
+
+    Examples:
+        >>> env = ResumableEnv("mountaincar", seed=0, maxconddiv=False)
+        >>> td = env.reset()
+        >>> td["action"] = torch.tensor([0, 0, 1])  # push right
+        >>> state = env.get_exact_state()
+        >>> first = env.step(td.clone())["next", "observation"]
+        >>> _ = [env.step(td.clone()) for _ in range(10)]  # move on
+        >>> env.set_exact_state([state])  # back to where it was
+        >>> bool((env.step(td.clone())["next", "observation"] == first).all())
+        True
+    """
+
+    def __init__(self, name: str, index: int = 0, **kwargs: Any) -> None:
+        super().__init__(make_env(name, **kwargs))
+        self.index = index
+
+    @property
+    def gym_env(self) -> gym.Env:
+        """The gymnasium env inside (``make_env``'s ``GymEnv``)."""
+        return self.base_env.base_env._env
+
+    def get_exact_state(self) -> dict[str, Any]:
+        """This sub-env's state: gymnasium's and ``make_env``'s transforms'."""
+        return {
+            "index": self.index,
+            "gym": gym_env_state(self.gym_env),
+            "transforms": copy.deepcopy(self.base_env.transform.state_dict()),
+        }
+
+    def set_exact_state(self, states: Sequence[Mapping[str, Any]]) -> None:
+        """Takes ``states[self.index]`` (one entry per sub-env of the batch)."""
+        state = states[self.index]
+        if state["index"] != self.index:
+            raise RuntimeError(
+                f"sub-env {self.index} was given the state of sub-env {state['index']}."
+            )
+        load_gym_env_state(self.gym_env, state["gym"])
+        self.base_env.transform.load_state_dict(state["transforms"])
+
+
+def _obs_bounds(env: EnvBase) -> tuple[torch.Tensor, torch.Tensor] | None:
+    spec = env.observation_spec["observation"]
+    if not isinstance(spec, Bounded):
+        return None
+    low, high = spec.space.low, spec.space.high
+    if not (torch.isfinite(low).all() and torch.isfinite(high).all()):
+        return None
+    return low, high
+
+
+def _observation_norm(probe: EnvBase) -> ObservationNorm | None:
+    """Maps a bounded observation box to ``[-1, 1]`` (``None`` if unbounded)."""
+    bounds = _obs_bounds(probe)
+    if bounds is None:
+        return None
+    low, high = bounds
+    return ObservationNorm(
+        loc=(low + high) / 2,
+        scale=(high - low) / 2,
+        in_keys=["observation"],
+        out_keys=["observation_norm"],
+        standard_normal=True,
+    )
+
+
+_SUB_ENV = {"seed": None, "rounding": False, "maxconddiv": False}
+
+
+def make_probe_env(config: RunConfig) -> ResumableEnv:
+    """One unseeded sub-env of the run's env, to read its specs."""
+    return ResumableEnv(config.env, **_SUB_ENV)
+
+
+def make_train_env(
+    config: RunConfig, reward: Transform | None = None
+) -> TransformedEnv:
+    """The run's batched env (see the module docstring), seeded with ``config.seed``.
+
+    ``reward`` is the intrinsic reward transform (default: ``config.method``'s,
+    built by :func:`~torchrl_maxconddiv.trainers.rewards.make_reward`), with
+    ``replace_reward=True``: ``("next", "reward")`` holds the intrinsic reward,
+    ``("next", "extrinsic_reward")`` the env's; ``RewardSum`` keeps their sums
+    over the episode (``episode_intrinsic_reward``, ``episode_extrinsic_reward``)
+    and ``StepCounter`` its length (``step_count``). Bounded observations (maze,
+    MountainCar) are also given in ``[-1, 1]`` as ``"observation_norm"``, which
+    the networks read; ``"observation"`` stays as the env gives it. The reward
+    transform is left in training mode (TorchRL puts a transform in eval mode
+    when it is attached; ``RNDTransform`` only updates its statistics in
+    training mode).
+    """
+    factory = functools.partial(ResumableEnv, config.env, **_SUB_ENV)
+    per_env = [{"index": i} for i in range(config.num_envs)]
+    if config.env_backend == "parallel":
+        batched = ParallelEnv(config.num_envs, factory, create_env_kwargs=per_env)
+    else:
+        batched = SerialEnv(config.num_envs, factory, create_env_kwargs=per_env)
+    probe = make_probe_env(config)
+    if reward is None:
+        reward = make_reward(config, probe).transform
+    transforms = []
+    if config.rounding:
+        discrete = env_facts(config.env).discrete
+        transforms.append(RoundTransform(2, action_keys=[] if discrete else None))
+    transforms += [
+        reward,
+        RewardSum(
+            in_keys=["intrinsic_reward", "extrinsic_reward"],
+            out_keys=["episode_intrinsic_reward", "episode_extrinsic_reward"],
+        ),
+        StepCounter(),
+    ]
+    norm = _observation_norm(probe)
+    probe.close()
+    if norm is not None:
+        transforms.append(norm)
+    env = TransformedEnv(batched, Compose(*transforms))
+    reward.train()
+    env.set_seed(config.seed)
+    return env
+
+
+def make_eval_env(config: RunConfig, seed: int) -> TransformedEnv:
+    """One env for evaluation: ``make_env(name, maxconddiv=False)`` (+ the norm).
+
+    The evaluation counts states only: it needs no intrinsic reward.
+    """
+    base = make_env(config.env, seed=None, rounding=config.rounding, maxconddiv=False)
+    norm = _observation_norm(base)
+    env = TransformedEnv(
+        base, Compose(norm) if norm is not None else Compose(), auto_unwrap=True
+    )
+    env.set_seed(seed)
+    return env
+
+
+def policy_in_key(env: EnvBase) -> str:
+    """The observation the networks read: ``"observation_norm"`` if the env has it."""
+    keys = env.observation_spec.keys()
+    return "observation_norm" if "observation_norm" in keys else "observation"
+
+
+def random_policy(env: EnvBase) -> RandomPolicy:
+    """Uniform random actions in the env's (bounded or one-hot) action spec."""
+    spec = env.action_spec
+    if not isinstance(spec, (Bounded, OneHot)):
+        raise TypeError(f"random actions need a bounded or one-hot spec, got {spec}.")
+    return RandomPolicy(spec)
