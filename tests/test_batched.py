@@ -266,7 +266,11 @@ class TestMaxCondDivPostProc:
         for key in ("postproc_reward", "intrinsic_reward"):
             got = data["next", key].squeeze(-1).double()
             torch.testing.assert_close(got, expected, rtol=RTOL, atol=ATOL)
-        carried = postproc._carry_len if path == "batched" else postproc._window_len
+        carried = (
+            postproc.carry_state["length"]
+            if path == "batched"
+            else postproc.window_state["length"]
+        )
         assert carried.shape == (3,) and carried.any()
 
     @pytest.mark.parametrize("path", PATHS)
@@ -324,9 +328,9 @@ class TestMaxCondDivPostProc:
         rb = b(as_td(z[:, 20:], done[:, 20:]))["next", "intrinsic_reward"]
         torch.testing.assert_close(ra, rb)
         if path == "batched":
-            assert a._carry_len.tolist() == [5, 5]  # 2 tau - 1 kept per env
+            assert a.carry_state["length"].tolist() == [5, 5]  # 2 tau - 1 kept per env
         else:
-            assert a._window_len.tolist() == [6, 6]  # the full windows
+            assert a.window_state["length"].tolist() == [6, 6]  # the full windows
         # both paths give the env-side rewards: the same numbers
         other = MaxCondDivPostProc(3, 1.0, path=PATHS[path == "batched"])
         other(as_td(z[:, :20], done[:, :20]))

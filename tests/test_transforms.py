@@ -36,6 +36,7 @@ from torchrl.envs import (
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_maxconddiv import MaxCondDivTransform
+from torchrl_maxconddiv.engine import Engine, KernelEngine
 
 TAU, SIGMA = 3, 1.5
 LENGTHS = (5, 8, 13)  # sub-env episode lengths: shorter than, near and above 2 tau
@@ -295,10 +296,10 @@ class TestMaxCondDivTransform:
         for _ in range(4):
             td = env.rand_step(td)
             td = td["next"].exclude("intrinsic_reward", "reward")
-        assert transform._window_len.tolist() == [4, 4, 4]
+        assert transform.window_state["length"].tolist() == [4, 4, 4]
         reset = torch.tensor([[False], [True], [False]])
         env.reset(td.set("_reset", reset))
-        assert transform._window_len.tolist() == [4, 0, 4]
+        assert transform.window_state["length"].tolist() == [4, 0, 4]
 
     def test_batched_env_inside_equals_outside(self):
         outside = make_batched(SerialEnv, transform_inside=False)
@@ -360,7 +361,7 @@ class TestMaxCondDivTransform:
             td = steps[-1]["next"].exclude(("agent", "r_int"), "reward")
         transform = env.transform[-1]
         td = env.reset(td.set("_reset", torch.tensor([[True], [False]])))
-        assert transform._window_len.tolist() == [0, 3]
+        assert transform.window_state["length"].tolist() == [0, 3]
         # env 1 goes on with its window (7 transitions: the oldest one is
         # dropped), env 0 starts afresh
         torch.testing.assert_close(
@@ -435,7 +436,7 @@ class TestMaxCondDivTransform:
         env = make_env(max_steps=9, device=device)
         data = env.rollout(20, break_when_any_done=False)
         assert data["next", "intrinsic_reward"].device.type == device
-        assert env.transform._window.device.type == device
+        assert env.transform.window_state["window"].device.type == device
         assert_matches_reference(data.cpu())
 
     # -------------------------------------------------------- specs & co.
@@ -545,7 +546,7 @@ class TestMaxCondDivTransform:
             "pickle": lambda t: pickle.loads(pickle.dumps(t)),
             "clone": lambda t: t.clone(),
         }[how](transform)
-        assert twin._window_len.tolist() == 5
+        assert twin.window_state["length"].tolist() == 5
         root = TensorDict(observation=torch.randn(3), action=torch.rand(2))
         nxt = TensorDict(
             observation=torch.randn(3), done=torch.zeros(1, dtype=torch.bool)
@@ -558,9 +559,11 @@ class TestMaxCondDivTransform:
         np.testing.assert_allclose(r_twin.item(), expected, rtol=RTOL)
         torch.testing.assert_close(r_twin, r_orig)
         # the step landed in each one's own buffers (what state_dict saves)
-        assert twin._window_len.tolist() == 6
-        assert transform._window_len.tolist() == 6
-        torch.testing.assert_close(twin.state_dict()["_window"], transform._window)
+        assert twin.window_state["length"].tolist() == 6
+        assert transform.window_state["length"].tolist() == 6
+        torch.testing.assert_close(
+            twin.state_dict()["_window"], transform.window_state["window"]
+        )
 
     def test_load_into_a_stepped_transform(self):
         # the transform caches views of its buffers (and the CPU kernel bound to
@@ -587,7 +590,9 @@ class TestMaxCondDivTransform:
         assert abs(expected) > 1e-3
         np.testing.assert_allclose(r_other.item(), expected, rtol=RTOL)
         torch.testing.assert_close(r_env, r_other)
-        torch.testing.assert_close(other.transform._window, env.transform._window)
+        torch.testing.assert_close(
+            other.transform.window_state["window"], env.transform.window_state["window"]
+        )
 
     # ------------------------------------------------------ reward modes
     def test_replace_reward(self):
@@ -638,19 +643,22 @@ class TestMaxCondDivTransform:
         # On CPU steps go straight from the tensordicts to the kernel; the
         # general path (cat, checks, torch bookkeeping) must give the same.
         rewards, calls = {}, []
-        original = MaxCondDivTransform._kernel_step
+        original = KernelEngine.step
+
+        def general(*args):
+            calls.append(1)
+            return Engine.step(*args)  # cat, checks, then the kernel on z
+
         for path in ("kernel", "general"):
             if path == "general":
-                monkeypatch.setattr(
-                    MaxCondDivTransform, "_kernel_step", lambda *a: calls.append(1)
-                )
+                monkeypatch.setattr(KernelEngine, "step", general)
             env = make_batched(SerialEnv, False)
             env.set_seed(0)
             torch.manual_seed(0)
             data = env.rollout(30, break_when_any_done=False)
             rewards[path] = data["next", "intrinsic_reward"]
             env.close()
-        monkeypatch.setattr(MaxCondDivTransform, "_kernel_step", original)
+        monkeypatch.setattr(KernelEngine, "step", original)
         assert len(calls) == 30 and data["next", "done"].any()
         assert torch.equal(rewards["kernel"], rewards["general"])
         assert_matches_reference(data)
@@ -693,7 +701,7 @@ class TestMaxCondDivTransform:
             assert (np.abs(expected[1:]) > 1e-2).all()
             got = direct[:, b, 0].double().numpy()
             np.testing.assert_allclose(got, expected, rtol=RTOL, atol=ATOL)
-        monkeypatch.setattr(MaxCondDivTransform, "_kernel_step", lambda *a: None)
+        monkeypatch.setattr(KernelEngine, "step", Engine.step)  # the general path
         assert torch.equal(direct, run())
 
     @pytest.mark.slow
@@ -804,7 +812,7 @@ class TestMaxCondDivTransform:
             ({"sigma_y": math.inf}, "^sigma_y must be finite and > 0"),
             ({"beta": math.nan}, "^beta must be a finite real"),
             ({"beta": math.inf}, "^beta must be a finite real"),
-            ({"divergence": "kl"}, "^divergence must"),
+            ({"divergence": "tv"}, "^divergence must"),  # kl, cmmd: valid now
             ({"beta": 1.0, "replace_reward": True}, "beta and replace_reward"),
             ({"method": "fast"}, "^method must"),
             ({"divergence": "joint", "method": "incremental"}, "method='exact'"),
@@ -838,7 +846,7 @@ class TestMaxCondDivTransform:
         transform = MaxCondDivTransform(TAU, done_key="finished")
         with pytest.raises(KeyError, match="done key 'finished' not found"):
             TransformedEnv(DriftEnv(), transform).rollout(3)
-        assert transform._window_len.tolist() == 0
+        assert transform.window_state["length"].tolist() == 0
 
     def test_unknown_done_key_forward(self):
         data = make_env().rollout(3)
@@ -950,34 +958,37 @@ class TestMaxCondDivTransform:
         td = env.reset()
         for _ in range(3):
             td = env.rand_step(td)["next"].exclude("intrinsic_reward", "reward")
-        window = env.transform._window.clone()
+        window = env.transform.window_state["window"].clone()
         match = (
             r"non-finite value \(NaN or inf\) in the observation "
             r"\['observation'\] at time t\+1;"
         )
         with pytest.raises(ValueError, match=match):
             env.rand_step(td)
-        assert env.transform._window_len.item() == 3
-        torch.testing.assert_close(env.transform._window, window)
+        assert env.transform.window_state["length"].item() == 3
+        torch.testing.assert_close(env.transform.window_state["window"], window)
 
     def test_nan_after_a_finite_check_of_the_same_tensor(self):
-        from torchrl_maxconddiv.transforms import _all_finite
+        from torchrl_maxconddiv.intrinsic import all_finite
 
         values = torch.randn(5)
-        assert _all_finite(values)
+        assert all_finite(values)
         values[2] = float("nan")  # same tensor object, now not finite
-        assert not _all_finite(values)
+        assert not all_finite(values)
 
     def test_steps_and_resets_keep_the_buffers(self):
         # the buffers are updated in place: the same tensors across steps and
         # episode resets (no copy of the state per step)
         env = make_env(max_steps=4, seed=8)
         env.rollout(2)
-        window, length = env.transform._window, env.transform._window_len
+        window, length = (
+            env.transform.window_state["window"],
+            env.transform.window_state["length"],
+        )
         data = env.rollout(11, break_when_any_done=False)  # resets at 4 and 8
         assert data["next", "done"].sum() >= 2
-        assert env.transform._window is window
-        assert env.transform._window_len is length
+        assert env.transform.window_state["window"] is window
+        assert env.transform.window_state["length"] is length
         assert length.item() == 11 % 4
 
     def test_batch_size_mismatch(self):
@@ -985,9 +996,10 @@ class TestMaxCondDivTransform:
         used.rollout(3)
         env = TransformedEnv(SerialEnv(2, [DriftEnv, DriftEnv]), used.transform.clone())
         td = env.reset()
-        env.transform._window_len.fill_(1)  # pretend the clone still holds data
+        # pretend the clone still holds data
+        env.transform.window_state["length"].fill_(1)
         with pytest.raises(RuntimeError, match="reset_window"):
             env.rand_step(td)
         env.transform.reset_window()
         env.rand_step(td)
-        assert env.transform._window_len.tolist() == [1, 1]
+        assert env.transform.window_state["length"].tolist() == [1, 1]

@@ -31,9 +31,9 @@ import numba
 import numpy as np
 import torch
 from numba import njit, prange, uintp
+from torch import Tensor
 
 from torchrl_maxconddiv.functional import EXP_MIN
-from torchrl_maxconddiv.incremental import _floor
 
 # A plain (scale 0) sum stays at or above exp(LINEAR_MIN): products of two such
 # sums cannot underflow, and terms below exp(EXP_MIN) are negligible against it.
@@ -47,7 +47,8 @@ _LINEAR_TINY = math.exp(LINEAR_MIN)
 PLAIN_EXP_MIN = LINEAR_MIN - 60.0
 _EPS = float(np.finfo(np.float64).eps)
 _TINY = float(np.finfo(np.float64).tiny)
-FLOOR = _floor(torch.float64)  # an empty sum's log scale, as the torch step
+# an empty sum's log scale, as the torch step (incremental._floor(torch.float64))
+FLOOR = float(np.finfo(np.float64).min) / 64
 
 # Only the distance loops are re-associated (vectorised sums of squares).
 _FAST = {"reassoc", "contract", "nsz"}
@@ -393,267 +394,311 @@ def _term(ms, sc, b, a1, a2, j):
 
 
 @njit(cache=True, error_model="numpy")
-def step_kernel(
-    window,
-    anchor,
-    sqnorm,
-    start,
-    length,
-    mant,
-    scale,
-    err,
-    z,
-    active,
-    x_dim,
-    sigma,
-    sigma_y,
-    rtol,
-    reward,
-    refreshed,
-    env_lo,
-    env_hi,
-):
-    """One step of envs ``env_lo..env_hi-1``, in place; see :func:`incremental.step`.
+def _scratch(dim, width):
+    """The per-call scratch of :func:`step_kernel`, by slot: kernel rows of
+    o, m, p (then of refreshed rows), stale rows, reward terms."""
+    return (
+        np.empty((6, width)),  # sq: squared x and y distances of 3 queries
+        np.empty((3, width)),  # log_k
+        np.empty((3, width)),  # log_kl
+        np.empty((3, width)),  # e_k = exp(log_k)
+        np.empty((3, width)),  # e_kl
+        np.empty(width, dtype=np.int64),  # bits (of _vexp)
+        np.empty((3, dim)),  # queries
+        np.empty(width, dtype=np.int64),  # stale rows
+        np.empty(width, dtype=np.int64),  # their stale halves
+        np.empty(width, dtype=np.int64),  # one group of them
+        np.empty(width, dtype=np.int64),  # flags: stale halves, by slot
+        np.empty((4, width + 1)),  # logs: reward terms in the log domain
+        np.empty(4),  # lin: ... and those summed as plain floats
+        np.empty(4, dtype=np.int64),  # count of logs per group
+        np.empty(4),  # total per group
+        np.empty(dim),  # zc: the new transition, anchored
+    )
 
-    State arrays as :class:`incremental.SlidingState` (float64, int64 for
-    ``start`` and ``length``), ``z`` ``[N, d]`` float64, ``active`` ``[N]``
-    bool. ``reward[n]`` gets the divergence, ``refreshed[n]`` the number of
-    rows recomputed exactly because of their error bound.
-    """
-    dim, width = window.shape[1:]
-    cx = 0.5 / (sigma * sigma)
-    cy = 0.5 / (sigma_y * sigma_y)
-    # scratch, by slot: kernel rows of o, m, p (then of refreshed rows)
-    sq = np.empty((6, width))
-    log_k = np.empty((3, width))
-    log_kl = np.empty((3, width))
-    e_k = np.empty((3, width))
-    e_kl = np.empty((3, width))
-    bits = np.empty(width, dtype=np.int64)
-    queries = np.empty((3, dim))
-    stale = np.empty(width, dtype=np.int64)
-    stale_halves = np.empty(width, dtype=np.int64)
-    stale_group = np.empty(width, dtype=np.int64)
-    flags = np.empty(width, dtype=np.int64)  # stale halves, by slot
-    logs = np.empty((4, width + 1))  # reward terms that need the log domain
-    lin = np.empty(4)  # ... and those summed as plain floats
-    count = np.empty(4, dtype=np.int64)
-    total = np.empty(4)
-    zc = np.empty(dim)
-    for n in range(env_lo, env_hi):
-        reward[n] = 0.0
-        refreshed[n] = 0
-        if not active[n]:
-            continue
-        win, ms, sc, er = window[n], mant[n], scale[n], err[n]
-        L, s = length[n], start[n]
-        full = L == width
-        L1 = L - 1 if full else L  # held once o has left
-        s1 = (s + 1) % width if full else s
-        nf = L // 2 - (1 if full else 0)  # former count once o has left
-        L2 = L1 + 1
-        nf2 = L2 // 2
-        move = nf2 > nf  # m, the oldest of the current half, joins the former
-        slot_o = s
-        slot_m = (s1 + nf) % width
-        slot_p = (s1 + L1) % width
-        if L1 == 0:
-            anchor[n, :] = z[n, :]
-        zx = zy = 0.0
-        for k in range(dim):
-            zc[k] = z[n, k] - anchor[n, k]
-            if k < x_dim:
-                zx += zc[k] * zc[k]
-            else:
-                zy += zc[k] * zc[k]
-        # relative error of one kernel term (the torch step's bound)
-        mx, my = zx, zy
-        for lo, hi in _ranges(s, 0, L, width):
-            mx = _max_range(sqnorm[n, 0], lo, hi, mx)
-            my = _max_range(sqnorm[n, 1], lo, hi, my)
-        eps_t = 4 * _EPS * (1.0 + 2 * cx * mx + 2 * cy * my)
 
-        # kernel rows of o (leaving), m (moving C -> F), p (new) over ages < L1
-        for k in range(dim):
-            queries[0, k] = win[k, slot_o] if full else zc[k]
-            queries[1, k] = win[k, slot_m] if move else zc[k]
-            queries[2, k] = zc[k]
-        _kernel_rows(
-            win, queries, s1, L1, x_dim, cx, cy, sq, log_k, log_kl, e_k, e_kl, bits
+@njit(cache=True, error_model="numpy")
+def _push(state, n, z, x_dim, cx, cy, zc):
+    """Where the new transition of env ``n`` goes (phase 1): the ring's
+    geometry after the step, the anchored transition ``zc`` and its norms,
+    and the error bound of one kernel term."""
+    window, anchor, sqnorm, start, length = (
+        state[0],
+        state[1],
+        state[2],
+        state[3],
+        state[4],
+    )
+    width = window.shape[2]
+    dim = window.shape[1]
+    L, s = length[n], start[n]
+    full = L == width
+    L1 = L - 1 if full else L  # held once o has left
+    s1 = (s + 1) % width if full else s
+    nf = L // 2 - (1 if full else 0)  # former count once o has left
+    L2 = L1 + 1
+    nf2 = L2 // 2
+    move = nf2 > nf  # m, the oldest of the current half, joins the former
+    if L1 == 0:
+        anchor[n, :] = z[n, :]
+    zx = zy = 0.0
+    for k in range(dim):
+        zc[k] = z[n, k] - anchor[n, k]
+        if k < x_dim:
+            zx += zc[k] * zc[k]
+        else:
+            zy += zc[k] * zc[k]
+    # relative error of one kernel term (the torch step's bound)
+    mx, my = zx, zy
+    for lo, hi in _ranges(s, 0, L, width):
+        mx = _max_range(sqnorm[n, 0], lo, hi, mx)
+        my = _max_range(sqnorm[n, 1], lo, hi, my)
+    eps_t = 4 * _EPS * (1.0 + 2 * cx * mx + 2 * cy * my)
+    return full, move, s, s1, L1, L2, nf, nf2, zx, zy, eps_t
+
+
+@njit(cache=True, error_model="numpy")
+def _slide_sums(ms, sc, er, s1, L1, full, move, log_k, log_kl, e_k, e_kl, eps_t):
+    """Every remaining row's sums (phase 2): o leaves F, m moves C -> F, p
+    enters C (row m's own sums are recomputed after). Plain sums vectorised,
+    then those on a log scale (rare: far-apart data) one by one."""
+    width = ms.shape[1]
+    f_o = 1.0 if full else 0.0
+    f_m = 1.0 if move else 0.0
+    n_log = 0
+    for lo, hi in _ranges(s1, 0, L1, width):
+        n_log += _plain_updates(
+            ms[0], sc[0], er[0], lo, hi, f_o, e_k[0], f_m, e_k[1], eps_t
         )
+        n_log += _plain_updates(
+            ms[1], sc[1], er[1], lo, hi, f_m, e_k[1], 1.0, e_k[2], eps_t
+        )
+        n_log += _plain_updates(
+            ms[2], sc[2], er[2], lo, hi, f_o, e_kl[0], f_m, e_kl[1], eps_t
+        )
+        n_log += _plain_updates(
+            ms[3], sc[3], er[3], lo, hi, f_m, e_kl[1], 1.0, e_kl[2], eps_t
+        )
+    for a in range(L1 if n_log else 0):
+        j = _slot(s1, a, width)
+        lko, lklo, eko, eklo = log_k[0, j], log_kl[0, j], e_k[0, j], e_kl[0, j]
+        lkm, lklm, ekm, eklm = log_k[1, j], log_kl[1, j], e_k[1, j], e_kl[1, j]
+        lkp, lklp, ekp, eklp = log_k[2, j], log_kl[2, j], e_k[2, j], e_kl[2, j]
+        if sc[0, j] != 0.0:
+            _update(ms, sc, er, 0, j, full, lko, eko, move, lkm, ekm, eps_t)
+        if sc[1, j] != 0.0:
+            _update(ms, sc, er, 1, j, move, lkm, ekm, True, lkp, ekp, eps_t)
+        if sc[2, j] != 0.0:
+            _update(ms, sc, er, 2, j, full, lklo, eklo, move, lklm, eklm, eps_t)
+        if sc[3, j] != 0.0:
+            _update(ms, sc, er, 3, j, move, lklm, eklm, True, lklp, eklp, eps_t)
 
-        # every remaining row: o leaves F, m moves C -> F, p enters C (row m's
-        # own sums are recomputed below). Plain sums vectorised, then those on
-        # a log scale (rare: far-apart data) one by one.
-        f_o = 1.0 if full else 0.0
-        f_m = 1.0 if move else 0.0
-        n_log = 0
-        for lo, hi in _ranges(s1, 0, L1, width):
-            n_log += _plain_updates(
-                ms[0], sc[0], er[0], lo, hi, f_o, e_k[0], f_m, e_k[1], eps_t
-            )
-            n_log += _plain_updates(
-                ms[1], sc[1], er[1], lo, hi, f_m, e_k[1], 1.0, e_k[2], eps_t
-            )
-            n_log += _plain_updates(
-                ms[2], sc[2], er[2], lo, hi, f_o, e_kl[0], f_m, e_kl[1], eps_t
-            )
-            n_log += _plain_updates(
-                ms[3], sc[3], er[3], lo, hi, f_m, e_kl[1], 1.0, e_kl[2], eps_t
-            )
-        for a in range(L1 if n_log else 0):
-            j = _slot(s1, a, width)
-            lko, lklo, eko, eklo = log_k[0, j], log_kl[0, j], e_k[0, j], e_kl[0, j]
-            lkm, lklm, ekm, eklm = log_k[1, j], log_kl[1, j], e_k[1, j], e_kl[1, j]
-            lkp, lklp, ekp, eklp = log_k[2, j], log_kl[2, j], e_k[2, j], e_kl[2, j]
-            if sc[0, j] != 0.0:
-                _update(ms, sc, er, 0, j, full, lko, eko, move, lkm, ekm, eps_t)
-            if sc[1, j] != 0.0:
-                _update(ms, sc, er, 1, j, move, lkm, ekm, True, lkp, ekp, eps_t)
-            if sc[2, j] != 0.0:
-                _update(ms, sc, er, 2, j, full, lklo, eklo, move, lklm, eklm, eps_t)
-            if sc[3, j] != 0.0:
-                _update(ms, sc, er, 3, j, move, lklm, eklm, True, lklp, eklp, eps_t)
 
-        # rows p and m exactly, over the new ages 0..L2-1 (p is age L1): the
-        # kernel rows hold stale values at slot p (o, or nothing), replaced here
-        if move:
-            log_k[1, slot_p], log_kl[1, slot_p] = log_k[2, slot_m], log_kl[2, slot_m]
-            e_k[1, slot_p], e_kl[1, slot_p] = e_k[2, slot_m], e_kl[2, slot_m]
-            log_k[1, slot_m], log_kl[1, slot_m], e_k[1, slot_m], e_kl[1, slot_m] = (
-                0.0,
-                0.0,
-                1.0,
-                1.0,
-            )
-            _exact_sums(
-                log_k[1], log_kl[1], e_k[1], e_kl[1], s1, L2, nf2, ms, sc, er, slot_m
-            )
-        log_k[2, slot_p], log_kl[2, slot_p], e_k[2, slot_p], e_kl[2, slot_p] = (
+@njit(cache=True, error_model="numpy")
+def _new_rows(ms, sc, er, s1, L2, nf2, move, slot_m, slot_p, log_k, log_kl, e_k, e_kl):
+    """Rows p and m exactly (phase 3), over the new ages 0..L2-1 (p is age
+    L1): the kernel rows hold stale values at slot p (o, or nothing),
+    replaced here."""
+    if move:
+        log_k[1, slot_p], log_kl[1, slot_p] = log_k[2, slot_m], log_kl[2, slot_m]
+        e_k[1, slot_p], e_kl[1, slot_p] = e_k[2, slot_m], e_kl[2, slot_m]
+        log_k[1, slot_m], log_kl[1, slot_m], e_k[1, slot_m], e_kl[1, slot_m] = (
             0.0,
             0.0,
             1.0,
             1.0,
         )
         _exact_sums(
-            log_k[2], log_kl[2], e_k[2], e_kl[2], s1, L2, nf2, ms, sc, er, slot_p
+            log_k[1], log_kl[1], e_k[1], e_kl[1], s1, L2, nf2, ms, sc, er, slot_m
+        )
+    log_k[2, slot_p], log_kl[2, slot_p], e_k[2, slot_p], e_kl[2, slot_p] = (
+        0.0,
+        0.0,
+        1.0,
+        1.0,
+    )
+    _exact_sums(log_k[2], log_kl[2], e_k[2], e_kl[2], s1, L2, nf2, ms, sc, er, slot_p)
+
+
+@njit(cache=True, error_model="numpy")
+def _refresh(win, ms, sc, er, s1, L2, nf2, x_dim, cx, cy, rtol, scratch):
+    """Rows whose error bound grew past rtol (cancellation) recomputed (phase
+    4); a plain sum that shrank below exp(LINEAR_MIN) takes its log scale.
+    Returns the number of rows recomputed."""
+    sq, log_k, log_kl, e_k, e_kl, bits, queries = scratch[:7]
+    stale, stale_halves, stale_group, flags = scratch[7:11]
+    width = win.shape[1]
+    # (Flags vectorised; rows collected one by one only if there are any.)
+    n_stale = n_flagged = n_tiny = 0
+    for lo, hi in _ranges(s1, 0, L2, width):  # an empty F needs no sums
+        nfl, nti = _stale_flags(ms, sc, er, lo, hi, nf2 > 0, rtol, flags)
+        n_flagged += nfl
+        n_tiny += nti
+    for a in range(L2 if n_flagged or n_tiny else 0):
+        j = _slot(s1, a, width)
+        if flags[j]:
+            stale[n_stale], stale_halves[n_stale] = j, flags[j]
+            n_stale += 1
+            continue
+        for c in range(4):
+            m = ms[c, j]
+            if sc[c, j] == 0.0 and 0.0 < m < _LINEAR_TINY:
+                ms[c, j], sc[c, j], er[c, j] = 1.0, math.log(m), er[c, j] / m
+    # Recompute them three rows per sweep, over the half their stale sums
+    # need (cancellation hits cross sums: A^C, B^C of F rows and A^F, B^F
+    # of C rows), or the whole window.
+    for halves in (1, 2, 3):
+        group = 0
+        for i in range(n_stale):
+            if stale_halves[i] == halves:
+                stale_group[group] = stale[i]
+                group += 1
+        a_lo = nf2 if halves == 2 else 0
+        a_hi = nf2 if halves == 1 else L2
+        lo_slot = s1 + a_lo - (width if s1 + a_lo >= width else 0)
+        for first in range(0, group, 3):
+            for r in range(3):
+                queries[r, :] = win[:, stale_group[min(first + r, group - 1)]]
+            nq = min(3, group - first)
+            _kernel_rows(
+                win,
+                queries,
+                lo_slot,
+                a_hi - a_lo,
+                x_dim,
+                cx,
+                cy,
+                sq,
+                log_k,
+                log_kl,
+                e_k,
+                e_kl,
+                bits,
+                nq,
+            )
+            for r in range(nq):
+                j = stale_group[first + r]
+                if halves == 3:  # the row's own slot: K(j, j) = 1
+                    log_k[r, j], log_kl[r, j] = 0.0, 0.0
+                    e_k[r, j], e_kl[r, j] = 1.0, 1.0
+                _exact_sums(
+                    log_k[r],
+                    log_kl[r],
+                    e_k[r],
+                    e_kl[r],
+                    s1,
+                    L2,
+                    nf2,
+                    ms,
+                    sc,
+                    er,
+                    j,
+                    halves,
+                )
+    return n_stale
+
+
+@njit(cache=True, error_model="numpy")
+def _divergence(ms, sc, s1, L2, nf2, scratch):
+    """The divergence (log S_f - log X_fc) + (log S_c - log X_cf) (phase 5):
+    the terms of plain rows as ratios (A^F >= 1 on F rows, A^C >= 1 on C
+    rows), the others as logs. Groups: 0 S_f, 1 X_fc (F rows), 2 S_c, 3 X_cf
+    (C rows)."""
+    logs, lin, count, total = scratch[11], scratch[12], scratch[13], scratch[14]
+    width = ms.shape[1]
+    lin[:] = 0.0
+    count[:] = 0
+    n_log = 0
+    for lo, hi in _ranges(s1, 0, nf2, width):
+        n_log += _plain_reward_sums(ms, sc, lo, hi, True, lin)
+    for lo, hi in _ranges(s1, nf2, L2, width):
+        n_log += _plain_reward_sums(ms, sc, lo, hi, False, lin)
+    if n_log:  # some sums on a log scale: term by term
+        lin[:] = 0.0
+    for a in range(L2 if n_log else 0):
+        j = _slot(s1, a, width)
+        g = 0 if a < nf2 else 2
+        own, other = (0, 1) if g == 0 else (1, 0)  # A of its half, the other
+        b_own, b_other = own + 2, other + 2
+        if sc[own, j] == 0.0 and sc[b_own, j] == 0.0:
+            lin[g] += ms[b_own, j] / ms[own, j] / ms[own, j]
+        else:
+            logs[g, count[g]] = _term(ms, sc, b_own, own, own, j)
+            count[g] += 1
+        if sc[own, j] == 0.0 and sc[other, j] == 0.0 and sc[b_other, j] == 0.0:
+            lin[g + 1] += ms[b_other, j] / ms[other, j] / ms[own, j]
+        else:
+            logs[g + 1, count[g + 1]] = _term(ms, sc, b_other, other, own, j)
+            count[g + 1] += 1
+    for g in range(4):
+        if lin[g] > 0.0:
+            logs[g, count[g]] = math.log(lin[g])
+            count[g] += 1
+        total[g] = _lse(logs[g], 0, count[g])
+    return (total[0] - total[1]) + (total[2] - total[3])
+
+
+@njit(cache=True, error_model="numpy")
+def step_kernel(state, z, active, x_dim, sigma, sigma_y, rtol, out, env_lo, env_hi):
+    """One step of envs ``env_lo..env_hi-1``, in place; see
+    :func:`torchrl_maxconddiv.incremental.step`.
+
+    ``state`` is the tuple of state arrays, in the order of
+    ``incremental.SlidingState`` (float64, int64 for ``start`` and
+    ``length``), ``z`` ``[N, d]`` float64, ``active`` ``[N]`` bool; ``out``
+    is ``(reward, refreshed)``: ``reward[n]`` gets the divergence,
+    ``refreshed[n]`` the number of rows recomputed exactly because of their
+    error bound. The phases: :func:`_push`, the kernel rows of o, m, p,
+    :func:`_slide_sums`, :func:`_new_rows`, :func:`_refresh`, clearing the
+    slots outside the window, :func:`_divergence`.
+    """
+    window, sqnorm, start, length = state[0], state[2], state[3], state[4]
+    mant, scale, err = state[5], state[6], state[7]
+    reward, refreshed = out
+    dim, width = window.shape[1:]
+    cx = 0.5 / (sigma * sigma)
+    cy = 0.5 / (sigma_y * sigma_y)
+    scratch = _scratch(dim, width)
+    sq, log_k, log_kl, e_k, e_kl, bits, queries = scratch[:7]
+    zc = scratch[15]
+    for n in range(env_lo, env_hi):
+        reward[n] = 0.0
+        refreshed[n] = 0
+        if not active[n]:
+            continue
+        win, ms, sc, er = window[n], mant[n], scale[n], err[n]
+        full, move, s, s1, L1, L2, nf, nf2, zx, zy, eps_t = _push(
+            state, n, z, x_dim, cx, cy, zc
+        )
+        slot_m = (s1 + nf) % width
+        slot_p = (s1 + L1) % width
+
+        # kernel rows of o (leaving), m (moving C -> F), p (new) over ages < L1
+        for k in range(dim):
+            queries[0, k] = win[k, s] if full else zc[k]
+            queries[1, k] = win[k, slot_m] if move else zc[k]
+            queries[2, k] = zc[k]
+        _kernel_rows(
+            win, queries, s1, L1, x_dim, cx, cy, sq, log_k, log_kl, e_k, e_kl, bits
+        )
+        _slide_sums(ms, sc, er, s1, L1, full, move, log_k, log_kl, e_k, e_kl, eps_t)
+        _new_rows(
+            ms, sc, er, s1, L2, nf2, move, slot_m, slot_p, log_k, log_kl, e_k, e_kl
         )
         win[:, slot_p] = zc
         sqnorm[n, 0, slot_p] = zx
         sqnorm[n, 1, slot_p] = zy
-
-        # Rows whose error bound grew past rtol (cancellation) are recomputed;
-        # a plain sum that shrank below exp(LINEAR_MIN) takes its log scale.
-        # (Flags vectorised; rows collected one by one only if there are any.)
-        n_stale = n_flagged = n_tiny = 0
-        for lo, hi in _ranges(s1, 0, L2, width):  # an empty F needs no sums
-            nfl, nti = _stale_flags(ms, sc, er, lo, hi, nf2 > 0, rtol, flags)
-            n_flagged += nfl
-            n_tiny += nti
-        for a in range(L2 if n_flagged or n_tiny else 0):
-            j = _slot(s1, a, width)
-            if flags[j]:
-                stale[n_stale], stale_halves[n_stale] = j, flags[j]
-                n_stale += 1
-                continue
-            for c in range(4):
-                m = ms[c, j]
-                if sc[c, j] == 0.0 and 0.0 < m < _LINEAR_TINY:
-                    ms[c, j], sc[c, j], er[c, j] = 1.0, math.log(m), er[c, j] / m
-        # Recompute them three rows per sweep, over the half their stale sums
-        # need (cancellation hits cross sums: A^C, B^C of F rows and A^F, B^F
-        # of C rows), or the whole window.
-        for halves in (1, 2, 3):
-            group = 0
-            for i in range(n_stale):
-                if stale_halves[i] == halves:
-                    stale_group[group] = stale[i]
-                    group += 1
-            a_lo = nf2 if halves == 2 else 0
-            a_hi = nf2 if halves == 1 else L2
-            lo_slot = s1 + a_lo - (width if s1 + a_lo >= width else 0)
-            for first in range(0, group, 3):
-                for r in range(3):
-                    queries[r, :] = win[:, stale_group[min(first + r, group - 1)]]
-                nq = min(3, group - first)
-                _kernel_rows(
-                    win,
-                    queries,
-                    lo_slot,
-                    a_hi - a_lo,
-                    x_dim,
-                    cx,
-                    cy,
-                    sq,
-                    log_k,
-                    log_kl,
-                    e_k,
-                    e_kl,
-                    bits,
-                    nq,
-                )
-                for r in range(nq):
-                    j = stale_group[first + r]
-                    if halves == 3:  # the row's own slot: K(j, j) = 1
-                        log_k[r, j], log_kl[r, j] = 0.0, 0.0
-                        e_k[r, j], e_kl[r, j] = 1.0, 1.0
-                    _exact_sums(
-                        log_k[r],
-                        log_kl[r],
-                        e_k[r],
-                        e_kl[r],
-                        s1,
-                        L2,
-                        nf2,
-                        ms,
-                        sc,
-                        er,
-                        j,
-                        halves,
-                    )
-        refreshed[n] = n_stale
+        refreshed[n] = _refresh(
+            win, ms, sc, er, s1, L2, nf2, x_dim, cx, cy, rtol, scratch
+        )
         for a in range(L2, width):  # slots outside the window hold nothing
             j = _slot(s1, a, width)
             for c in range(4):
                 ms[c, j], sc[c, j], er[c, j] = 0.0, FLOOR, 0.0
         start[n] = s1
         length[n] = L2
-        if L2 < 2:
-            continue
-
-        # The divergence (log S_f - log X_fc) + (log S_c - log X_cf): the terms
-        # of plain rows as ratios (A^F >= 1 on F rows, A^C >= 1 on C rows), the
-        # others as logs. Groups: 0 S_f, 1 X_fc (F rows), 2 S_c, 3 X_cf (C rows).
-        lin[:] = 0.0
-        count[:] = 0
-        n_log = 0
-        for lo, hi in _ranges(s1, 0, nf2, width):
-            n_log += _plain_reward_sums(ms, sc, lo, hi, True, lin)
-        for lo, hi in _ranges(s1, nf2, L2, width):
-            n_log += _plain_reward_sums(ms, sc, lo, hi, False, lin)
-        if n_log:  # some sums on a log scale: term by term
-            lin[:] = 0.0
-        for a in range(L2 if n_log else 0):
-            j = _slot(s1, a, width)
-            g = 0 if a < nf2 else 2
-            own, other = (0, 1) if g == 0 else (1, 0)  # A of its half, the other
-            b_own, b_other = own + 2, other + 2
-            if sc[own, j] == 0.0 and sc[b_own, j] == 0.0:
-                lin[g] += ms[b_own, j] / ms[own, j] / ms[own, j]
-            else:
-                logs[g, count[g]] = _term(ms, sc, b_own, own, own, j)
-                count[g] += 1
-            if sc[own, j] == 0.0 and sc[other, j] == 0.0 and sc[b_other, j] == 0.0:
-                lin[g + 1] += ms[b_other, j] / ms[other, j] / ms[own, j]
-            else:
-                logs[g + 1, count[g + 1]] = _term(ms, sc, b_other, other, own, j)
-                count[g + 1] += 1
-        for g in range(4):
-            if lin[g] > 0.0:
-                logs[g, count[g]] = math.log(lin[g])
-                count[g] += 1
-            total[g] = _lse(logs[g], 0, count[g])
-        reward[n] = (total[0] - total[1]) + (total[2] - total[3])
+        if L2 >= 2:
+            reward[n] = _divergence(ms, sc, s1, L2, nf2, scratch)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -720,24 +765,7 @@ def prepare_step(z, s_t, a_t, s_next, step_mask, ended, active, ends):
 
 @njit(cache=True, error_model="numpy", parallel=True)
 def step_and_end(
-    window,
-    anchor,
-    sqnorm,
-    start,
-    length,
-    mant,
-    scale,
-    err,
-    z,
-    active,
-    ends,
-    x_dim,
-    sigma,
-    sigma_y,
-    rtol,
-    reward,
-    refreshed,
-    n_chunks,
+    state, z, active, ends, x_dim, sigma, sigma_y, rtol, reward, refreshed, n_chunks
 ):
     """:func:`step_kernel` of the ``active`` envs (split into ``n_chunks``
     parallel chunks if more than one: same arithmetic per env, bit-identical),
@@ -747,18 +775,14 @@ def step_and_end(
     Python, so it must not be called from other jitted code.
     """
     n_envs = z.shape[0]
+    length = state[4]
+    out = (reward, refreshed)
     if n_chunks > 1:
         for c in prange(n_chunks):
-            step_kernel(
-                window, anchor, sqnorm, start, length, mant, scale, err, z, active,
-                x_dim, sigma, sigma_y, rtol, reward, refreshed,
-                c * n_envs // n_chunks, (c + 1) * n_envs // n_chunks,
-            )  # fmt: skip
+            lo, hi = c * n_envs // n_chunks, (c + 1) * n_envs // n_chunks
+            step_kernel(state, z, active, x_dim, sigma, sigma_y, rtol, out, lo, hi)
     else:
-        step_kernel(
-            window, anchor, sqnorm, start, length, mant, scale, err, z, active,
-            x_dim, sigma, sigma_y, rtol, reward, refreshed, 0, n_envs,
-        )  # fmt: skip
+        step_kernel(state, z, active, x_dim, sigma, sigma_y, rtol, out, 0, n_envs)
     finite = True
     for n in range(n_envs):
         if ends[n]:
@@ -769,23 +793,7 @@ def step_and_end(
 
 @njit(cache=True, error_model="numpy", parallel=True)
 def trajectory_step(
-    window,
-    anchor,
-    sqnorm,
-    start,
-    length,
-    mant,
-    scale,
-    err,
-    z,
-    done,
-    x_dim,
-    sigma,
-    sigma_y,
-    rtol,
-    reward,
-    refreshed,
-    n_chunks,
+    state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, n_chunks
 ):
     """``T`` steps of every env: ``z`` ``[T, N, d]`` float64, ``done`` ``[T, N]``
     bool (an env's window is emptied after a step where it is set).
@@ -796,6 +804,7 @@ def trajectory_step(
     core's cache). Returns whether every reward is finite.
     """
     steps, n_envs = z.shape[0], z.shape[1]
+    length = state[4]
     active = np.ones(n_envs, dtype=np.bool_)
     step_refreshed = np.empty(n_envs, dtype=np.int64)  # chunks: disjoint slices
     for c in prange(n_chunks):
@@ -804,11 +813,8 @@ def trajectory_step(
         for n in range(lo, hi):
             refreshed[n] = 0
         for t in range(steps):
-            step_kernel(
-                window, anchor, sqnorm, start, length, mant, scale, err, z[t],
-                active, x_dim, sigma, sigma_y, rtol, reward[t], step_refreshed,
-                lo, hi,
-            )  # fmt: skip
+            out = (reward[t], step_refreshed)
+            step_kernel(state, z[t], active, x_dim, sigma, sigma_y, rtol, out, lo, hi)
             for n in range(lo, hi):
                 refreshed[n] += step_refreshed[n]
                 if done[t, n]:
@@ -833,3 +839,221 @@ def set_threads(n: int) -> None:
     if _threads[0] != n:
         numba.set_num_threads(n)
         _threads[0] = n
+
+
+def kernel_applies(state) -> bool:
+    """Whether the kernel can step ``state`` (a SlidingState): float64 CPU
+    tensors that need no gradient."""
+    return (
+        state.window.device.type == "cpu"
+        and state.window.dtype == torch.float64
+        and not any(t.requires_grad for t in state)
+    )
+
+
+def _nonfinite_reward() -> RuntimeError:
+    return RuntimeError(
+        "KernelStepper computed a non-finite reward from finite inputs; "
+        "please report this with the window that produced it."
+    )
+
+
+class KernelStepper:
+    """The incremental step on this kernel, bound to one state, in place.
+
+    Holds numpy views of the state (made once: callers that step the same
+    tensors every env step, like :class:`MaxCondDivTransform`, save their
+    conversion). The kernel uses as many threads as ``torch.get_num_threads()``
+    (one chunk of envs each) when there are several envs.
+
+    Args:
+        state (SlidingState): a float64 CPU state
+            (:func:`~torchrl_maxconddiv.incremental.init_state`), stepped in
+            place.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_maxconddiv import incremental as inc
+        >>> state = inc.init_state(2, 8, 5)  # 2 envs, 2 tau = 8, d = 3 + 2
+        >>> stepper = inc.KernelStepper(state)
+        >>> for _ in range(8):
+        ...     reward = stepper(torch.randn(2, 5), 3, 1.0, 1.0)
+        >>> state.length.tolist(), reward.shape
+        ([8, 8], torch.Size([2]))
+    """
+
+    def __init__(self, state) -> None:
+        if not kernel_applies(state):
+            raise ValueError(
+                "backend='cpu_kernel' needs a float64 state on the CPU "
+                f"(got {state.window.dtype} on {state.window.device})."
+            )
+        self.state = state
+        self._arrays = tuple(t.numpy() for t in state)  # views: written in place
+        n_envs = state.window.shape[0]
+        self._everyone = np.ones(n_envs, dtype=bool)
+        self._refreshed = np.empty(n_envs, dtype=np.int64)
+        self._n_envs = n_envs
+        # scratch of step_transitions
+        self._z = np.empty(state.window.shape[:2])
+        self._active = np.empty(n_envs, dtype=bool)
+        self._ends = np.empty(n_envs, dtype=bool)
+        self._no_ends = np.zeros(n_envs, dtype=bool)
+        self._everyone2d = np.ones((n_envs, 1), dtype=bool)
+        self._no_end = np.zeros((n_envs, 0), dtype=bool)
+        self._max_threads = max_threads()
+
+    @property
+    def refreshed(self) -> np.ndarray:
+        """Rows recomputed exactly at the last step, per env."""
+        return self._refreshed
+
+    def __call__(
+        self,
+        z: Tensor,
+        x_dim: int,
+        sigma: float,
+        sigma_y: float,
+        step_mask: Tensor | None = None,
+        rtol: float = 1e-9,
+    ) -> Tensor:
+        """Steps the state with ``z`` ``[N, d]``; returns the rewards ``[N]``."""
+        n_envs = self._everyone.shape[0]
+        if step_mask is None:
+            active = self._everyone
+        else:
+            active = step_mask.to(device="cpu", dtype=torch.bool).reshape(n_envs)
+            active = active.numpy()
+        z = z.detach().to(device="cpu", dtype=torch.float64).reshape(n_envs, -1)
+        reward = torch.empty(n_envs, dtype=torch.float64)
+        inputs = (z.contiguous().numpy(), active, self._no_ends)
+        # (finiteness is the caller's to check, as for the torch step)
+        self._launch(
+            step_and_end,
+            inputs,
+            x_dim,
+            sigma,
+            sigma_y,
+            rtol,
+            reward.numpy(),
+        )
+        return reward
+
+    def step_transitions(
+        self,
+        s_t: Tensor,
+        a_t: Tensor,
+        s_next: Tensor,
+        sigma: float,
+        sigma_y: float,
+        ended: Tensor | None = None,
+        step_mask: Tensor | None = None,
+        rtol: float = 1e-9,
+    ) -> np.ndarray | None:
+        """One step from the transition's parts, then empties the ``ended`` windows.
+
+        The per-env-step path of :class:`MaxCondDivTransform`: ``s_t``, ``a_t``,
+        ``s_next`` are ``[N, .]`` CPU tensors of any numeric dtypes, gathered
+        into float64 and checked (one compiled pass per dtype), then stepped
+        and the ended windows emptied (one float64 call). ``ended`` and
+        ``step_mask`` are bool, ``[N]`` or ``[N, ...]`` (an env counts as
+        ended / stepping if any of its entries is set; ``ended`` counts where
+        the env stepped). Returns the rewards
+        ``[N]`` (float64), or ``None``, with the state untouched, if a value is
+        NaN or infinite (a non-finite reward from finite inputs, a bug, raises
+        a RuntimeError).
+        """
+        z = self._z
+        n_envs = z.shape[0]
+        parts = [
+            t.detach().numpy() if t.requires_grad else t.numpy()
+            for t in (s_t, a_t, s_next)
+        ]
+        mask = self._everyone2d if step_mask is None else step_mask.numpy()
+        end = self._no_end if ended is None else ended.numpy()
+        if mask.ndim != 2 or mask.shape[0] != n_envs:
+            mask = mask.reshape(n_envs, -1)
+        if end.ndim != 2 or end.shape[0] != n_envs:
+            end = end.reshape(n_envs, -1)
+        if any(p.ndim != 2 for p in parts):
+            outcome = BAD_SHAPES
+        else:
+            outcome = prepare_step(z, *parts, mask, end, self._active, self._ends)
+        if outcome == BAD_SHAPES:
+            raise ValueError(
+                f"step_transitions: s_t, a_t, s_next must be [{n_envs}, .] with "
+                f"{z.shape[1]} columns together (the state's d), and ended and "
+                f"step_mask [{n_envs}, ...]; got shapes "
+                f"{[tuple(t.shape) for t in (s_t, a_t, s_next)]}, "
+                f"{end.shape}, {mask.shape}."
+            )
+        if outcome == NONFINITE_INPUT:
+            return None
+        reward = np.empty(n_envs)
+        x_dim = s_t.shape[1] + a_t.shape[1]
+        inputs = (z, self._active, self._ends)
+        if not self._launch(step_and_end, inputs, x_dim, sigma, sigma_y, rtol, reward):
+            raise _nonfinite_reward()
+        return reward
+
+    def step_trajectory(
+        self,
+        z: Tensor,
+        x_dim: int,
+        sigma: float,
+        sigma_y: float,
+        done: Tensor,
+        rtol: float = 1e-9,
+    ) -> np.ndarray:
+        """``T`` steps of every env in one compiled call: ``z`` ``[N, T, d]``
+        (finite), ``done`` ``[N, T]`` bool (the window of an env is emptied
+        after its done steps). Returns the rewards ``[N, T]`` (float64); the
+        same as ``T`` calls of ``self(z[:, t], ...)`` and ends.
+
+        The path of :class:`MaxCondDivPostProc`: each env's state stays in one
+        core's cache over the ``T`` steps.
+        """
+        n_envs, dim = self._z.shape
+        if z.dim() != 3 or z.shape[0] != n_envs or z.shape[2] != dim:
+            raise ValueError(
+                f"step_trajectory: z must be [{n_envs}, T, {dim}], got "
+                f"{tuple(z.shape)}."
+            )
+        if tuple(done.shape) != tuple(z.shape[:2]):
+            raise ValueError(
+                f"step_trajectory: done must be {tuple(z.shape[:2])}, got "
+                f"{tuple(done.shape)}."
+            )
+        zt = z.detach().to(device="cpu", dtype=torch.float64).transpose(0, 1)
+        zt = zt.contiguous().numpy()
+        done_t = done.to(device="cpu", dtype=torch.bool).T.contiguous().numpy()
+        reward = np.empty(zt.shape[:2])
+        inputs = (zt, done_t)
+        if not self._launch(
+            trajectory_step, inputs, x_dim, sigma, sigma_y, rtol, reward
+        ):
+            raise _nonfinite_reward()
+        return np.ascontiguousarray(reward.T)
+
+    def _threads(self) -> int:
+        """Threads for this step: torch's intra-op setting, at most one per env."""
+        threads = min(torch.get_num_threads(), self._n_envs, self._max_threads)
+        if threads > 1:
+            set_threads(threads)
+        return threads
+
+    def _launch(self, kernel, inputs, x_dim, sigma, sigma_y, rtol, reward) -> bool:
+        """``kernel(state arrays, *inputs, scalars, reward, refreshed, threads)``:
+        the argument order of the parallel kernels (the state arrays as one
+        tuple)."""
+        return kernel(
+            self._arrays,
+            *inputs,
+            int(x_dim),
+            float(sigma),
+            float(sigma_y),
+            float(rtol),
+            reward,
+            self._refreshed,
+            self._threads(),
+        )

@@ -41,11 +41,12 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import numpy as np
 import torch
 from torch import Tensor
 
+from torchrl_maxconddiv._cpu_kernel import KernelStepper, kernel_applies
 from torchrl_maxconddiv.functional import EXP_MIN, logsumexp
+from torchrl_maxconddiv.window import ring_view
 
 __all__ = [
     "KernelStepper",
@@ -93,7 +94,24 @@ def init_state(
     dtype: torch.dtype = torch.float64,
     device: torch.device | str | None = None,
 ) -> SlidingState:
-    """Empty windows of ``width`` transitions of size ``dim`` for ``n_envs`` envs."""
+    """Empty windows of ``width`` transitions of size ``dim`` for ``n_envs`` envs.
+
+    Args:
+        n_envs (int): the number of envs ``N``.
+        width (int): the window length ``W = 2 tau``.
+        dim (int): the transition size ``d``.
+
+    Keyword Args:
+        dtype (torch.dtype, optional): of the sums and windows. Defaults to
+            ``torch.float64``.
+        device (torch.device or str, optional): Defaults to ``None`` (torch's
+            default device).
+
+    Examples:
+        >>> state = init_state(2, 8, 5)
+        >>> state.window.shape, state.length.tolist()
+        (torch.Size([2, 5, 8]), [0, 0])
+    """
     return SlidingState(
         window=torch.zeros(n_envs, dim, width, dtype=dtype, device=device),
         anchor=torch.zeros(n_envs, dim, dtype=dtype, device=device),
@@ -108,12 +126,7 @@ def init_state(
 
 def window_view(state: SlidingState) -> tuple[Tensor, Tensor]:
     """The windows oldest-first, ``[N, W, d]``, and their lengths (left-aligned)."""
-    dim, width = state.window.shape[1:]
-    slots = (
-        state.start[:, None] + torch.arange(width, device=state.start.device)
-    ) % width
-    index = slots[:, None].expand(-1, dim, -1)
-    return state.window.gather(2, index).mT + state.anchor[:, None], state.length
+    return ring_view(state.window, state.anchor, state.start, state.length)
 
 
 def end_episodes(
@@ -130,7 +143,7 @@ def end_episodes(
 
 def _floor(dtype: torch.dtype) -> float:
     # The same floor as log_gaussian_kernel: exp of it is 0, and it never overflows.
-    return torch.finfo(dtype).min / 64
+    return torch.finfo(dtype).min / 64  # (the CPU kernel's FLOOR for float64)
 
 
 def _part_norms(v: Tensor, x_dim: int) -> Tensor:
@@ -216,17 +229,28 @@ def step(
     of ended episodes afterwards with :func:`end_episodes`.
 
     Args:
-        rtol: a row's sums are recomputed exactly once the running bound on
-            their rounding error exceeds ``rtol`` times their value (cancellation
-            when dominant terms leave). ``rtol=inf`` disables it (for tests).
-        inplace: update the state's tensors in place (saves copies per step)
-            instead of returning new ones.
-        backend: ``"torch"`` (tensor ops, any device, traceable by
-            :func:`torch.compile`), ``"cpu_kernel"`` (one compiled loop,
-            :mod:`torchrl_maxconddiv._cpu_kernel`; float64 CPU states only) or
-            ``"auto"``: the kernel where it applies, else torch. Both give the
-            same rewards and states (within rounding) and continue each
-            other's windows.
+        state (SlidingState): the windows of ``N`` envs (:func:`init_state`).
+        z (Tensor): ``[N, d]``, the new transitions ``concat(s_t, a_t, s_{t+1})``.
+        x_dim (int): the size of ``x = concat(s_t, a_t)``.
+        sigma (float): Gaussian kernel width on ``x``.
+        sigma_y (float): Gaussian kernel width on ``y = s_{t+1}``.
+
+    Keyword Args:
+        step_mask (Tensor, optional): ``[N]`` bool, the envs that step.
+            Defaults to ``None`` (all of them).
+        rtol (float, optional): a row's sums are recomputed exactly once the
+            running bound on their rounding error exceeds ``rtol`` times their
+            value (cancellation when dominant terms leave); ``inf`` disables it
+            (for tests). Defaults to ``1e-9``.
+        inplace (bool, optional): update the state's tensors in place (saves
+            copies per step) instead of returning new ones. Defaults to
+            ``False``.
+        backend (str, optional): ``"torch"`` (tensor ops, any device,
+            traceable by :func:`torch.compile`), ``"cpu_kernel"`` (one compiled
+            loop, :mod:`torchrl_maxconddiv._cpu_kernel`; float64 CPU states
+            only) or ``"auto"``: the kernel where it applies, else torch. Both
+            give the same rewards and states (within rounding) and continue
+            each other's windows. Defaults to ``"auto"``.
 
     Returns:
         ``(new_state, reward)``, reward ``[N]`` in the state's dtype.
@@ -390,225 +414,10 @@ def step(
 
 
 def _kernel_applies(state: SlidingState) -> bool:
-    return (
-        state.window.device.type == "cpu"
-        and state.window.dtype == torch.float64
-        and not any(t.requires_grad for t in state)
-    )
+    return kernel_applies(state)
 
 
 def _kernel_step(state, z, x_dim, sigma, sigma_y, step_mask, rtol, inplace):
     if not inplace:
         state = SlidingState(*(t.clone() for t in state))
     return state, KernelStepper(state)(z, x_dim, sigma, sigma_y, step_mask, rtol)
-
-
-def _nonfinite_reward() -> RuntimeError:
-    return RuntimeError(
-        "KernelStepper computed a non-finite reward from finite inputs; "
-        "please report this with the window that produced it."
-    )
-
-
-class KernelStepper:
-    """:func:`step` with the CPU kernel, bound to one state's tensors, in place.
-
-    Holds numpy views of the state (made once: callers that step the same
-    tensors every env step, like :class:`MaxCondDivTransform`, save their
-    conversion). The kernel uses as many threads as ``torch.get_num_threads()``
-    (one chunk of envs each) when there are several envs.
-
-    Args:
-        state: a float64 CPU state (:func:`init_state`); stepped in place.
-
-    Examples:
-        >>> import torch
-        >>> from torchrl_maxconddiv import incremental as inc
-        >>> state = inc.init_state(2, 8, 5)  # 2 envs, 2 tau = 8, d = 3 + 2
-        >>> stepper = inc.KernelStepper(state)
-        >>> for _ in range(8):
-        ...     reward = stepper(torch.randn(2, 5), 3, 1.0, 1.0)
-        >>> state.length.tolist(), reward.shape
-        ([8, 8], torch.Size([2]))
-    """
-
-    def __init__(self, state: SlidingState) -> None:
-        if not _kernel_applies(state):
-            raise ValueError(
-                "backend='cpu_kernel' needs a float64 state on the CPU "
-                f"(got {state.window.dtype} on {state.window.device})."
-            )
-        self.state = state
-        self._arrays = tuple(t.numpy() for t in state)  # views: written in place
-        n_envs = state.window.shape[0]
-        self._everyone = np.ones(n_envs, dtype=bool)
-        self._refreshed = np.empty(n_envs, dtype=np.int64)
-        self._n_envs = n_envs
-        # scratch of step_transitions
-        self._z = np.empty(state.window.shape[:2])
-        self._active = np.empty(n_envs, dtype=bool)
-        self._ends = np.empty(n_envs, dtype=bool)
-        self._no_ends = np.zeros(n_envs, dtype=bool)
-        self._everyone2d = np.ones((n_envs, 1), dtype=bool)
-        self._no_end = np.zeros((n_envs, 0), dtype=bool)
-        from torchrl_maxconddiv import _cpu_kernel  # imports this module
-
-        self._kernel = _cpu_kernel
-        self._max_threads = _cpu_kernel.max_threads()
-
-    @property
-    def refreshed(self) -> np.ndarray:
-        """Rows recomputed exactly at the last step, per env."""
-        return self._refreshed
-
-    def __call__(
-        self,
-        z: Tensor,
-        x_dim: int,
-        sigma: float,
-        sigma_y: float,
-        step_mask: Tensor | None = None,
-        rtol: float = 1e-9,
-    ) -> Tensor:
-        """Steps the state with ``z`` ``[N, d]``; returns the rewards ``[N]``."""
-        n_envs = self._everyone.shape[0]
-        if step_mask is None:
-            active = self._everyone
-        else:
-            active = step_mask.to(device="cpu", dtype=torch.bool).reshape(n_envs)
-            active = active.numpy()
-        z = z.detach().to(device="cpu", dtype=torch.float64).reshape(n_envs, -1)
-        reward = torch.empty(n_envs, dtype=torch.float64)
-        inputs = (z.contiguous().numpy(), active, self._no_ends)
-        # (finiteness is the caller's to check, as for the torch step)
-        self._launch(
-            self._kernel.step_and_end,
-            inputs,
-            x_dim,
-            sigma,
-            sigma_y,
-            rtol,
-            reward.numpy(),
-        )
-        return reward
-
-    def step_transitions(
-        self,
-        s_t: Tensor,
-        a_t: Tensor,
-        s_next: Tensor,
-        sigma: float,
-        sigma_y: float,
-        ended: Tensor | None = None,
-        step_mask: Tensor | None = None,
-        rtol: float = 1e-9,
-    ) -> np.ndarray | None:
-        """One step from the transition's parts, then empties the ``ended`` windows.
-
-        The per-env-step path of :class:`MaxCondDivTransform`: ``s_t``, ``a_t``,
-        ``s_next`` are ``[N, .]`` CPU tensors of any numeric dtypes, gathered
-        into float64 and checked (one compiled pass per dtype), then stepped
-        and the ended windows emptied (one float64 call). ``ended`` and
-        ``step_mask`` are bool, ``[N]`` or ``[N, ...]`` (an env counts as
-        ended / stepping if any of its entries is set; ``ended`` counts where
-        the env stepped). Returns the rewards
-        ``[N]`` (float64), or ``None``, with the state untouched, if a value is
-        NaN or infinite (a non-finite reward from finite inputs, a bug, raises
-        a RuntimeError).
-        """
-        z = self._z
-        n_envs = z.shape[0]
-        parts = [
-            t.detach().numpy() if t.requires_grad else t.numpy()
-            for t in (s_t, a_t, s_next)
-        ]
-        mask = self._everyone2d if step_mask is None else step_mask.numpy()
-        end = self._no_end if ended is None else ended.numpy()
-        if mask.ndim != 2 or mask.shape[0] != n_envs:
-            mask = mask.reshape(n_envs, -1)
-        if end.ndim != 2 or end.shape[0] != n_envs:
-            end = end.reshape(n_envs, -1)
-        kernel = self._kernel
-        if any(p.ndim != 2 for p in parts):
-            outcome = kernel.BAD_SHAPES
-        else:
-            outcome = kernel.prepare_step(
-                z, *parts, mask, end, self._active, self._ends
-            )
-        if outcome == kernel.BAD_SHAPES:
-            raise ValueError(
-                f"step_transitions: s_t, a_t, s_next must be [{n_envs}, .] with "
-                f"{z.shape[1]} columns together (the state's d), and ended and "
-                f"step_mask [{n_envs}, ...]; got shapes "
-                f"{[tuple(t.shape) for t in (s_t, a_t, s_next)]}, "
-                f"{end.shape}, {mask.shape}."
-            )
-        if outcome == kernel.NONFINITE_INPUT:
-            return None
-        reward = np.empty(n_envs)
-        x_dim = s_t.shape[1] + a_t.shape[1]
-        inputs = (z, self._active, self._ends)
-        if not self._launch(
-            kernel.step_and_end, inputs, x_dim, sigma, sigma_y, rtol, reward
-        ):
-            raise _nonfinite_reward()
-        return reward
-
-    def step_trajectory(
-        self,
-        z: Tensor,
-        x_dim: int,
-        sigma: float,
-        sigma_y: float,
-        done: Tensor,
-        rtol: float = 1e-9,
-    ) -> np.ndarray:
-        """``T`` steps of every env in one compiled call: ``z`` ``[N, T, d]``
-        (finite), ``done`` ``[N, T]`` bool (the window of an env is emptied
-        after its done steps). Returns the rewards ``[N, T]`` (float64); the
-        same as ``T`` calls of ``self(z[:, t], ...)`` and ends.
-
-        The path of :class:`MaxCondDivPostProc`: each env's state stays in one
-        core's cache over the ``T`` steps.
-        """
-        n_envs, dim = self._z.shape
-        if z.dim() != 3 or z.shape[0] != n_envs or z.shape[2] != dim:
-            raise ValueError(
-                f"step_trajectory: z must be [{n_envs}, T, {dim}], got "
-                f"{tuple(z.shape)}."
-            )
-        if tuple(done.shape) != tuple(z.shape[:2]):
-            raise ValueError(
-                f"step_trajectory: done must be {tuple(z.shape[:2])}, got "
-                f"{tuple(done.shape)}."
-            )
-        zt = z.detach().to(device="cpu", dtype=torch.float64).transpose(0, 1)
-        zt = zt.contiguous().numpy()
-        done_t = done.to(device="cpu", dtype=torch.bool).T.contiguous().numpy()
-        reward = np.empty(zt.shape[:2])
-        kernel = self._kernel.trajectory_step
-        if not self._launch(kernel, (zt, done_t), x_dim, sigma, sigma_y, rtol, reward):
-            raise _nonfinite_reward()
-        return np.ascontiguousarray(reward.T)
-
-    def _threads(self) -> int:
-        """Threads for this step: torch's intra-op setting, at most one per env."""
-        threads = min(torch.get_num_threads(), self._n_envs, self._max_threads)
-        if threads > 1:
-            self._kernel.set_threads(threads)
-        return threads
-
-    def _launch(self, kernel, inputs, x_dim, sigma, sigma_y, rtol, reward) -> bool:
-        """``kernel(state arrays, *inputs, scalars, reward, refreshed, threads)``:
-        the argument order of the parallel kernels."""
-        return kernel(
-            *self._arrays,
-            *inputs,
-            int(x_dim),
-            float(sigma),
-            float(sigma_y),
-            float(rtol),
-            reward,
-            self._refreshed,
-            self._threads(),
-        )

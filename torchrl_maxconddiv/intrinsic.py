@@ -33,9 +33,15 @@ from tensordict.utils import NestedKey, unravel_key
 from torch import Tensor
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
-from torchrl.envs.transforms.utils import _get_reset
 
-__all__ = ["IntrinsicRewardAdapter", "IntrinsicRewardTransform"]
+from torchrl_maxconddiv._compat import get_entry, get_reset, set_entry
+
+__all__ = [
+    "IntrinsicRewardAdapter",
+    "IntrinsicRewardTransform",
+    "get_entry",
+    "set_entry",
+]
 
 # (numpy has no bfloat16)
 NUMPY_FLOATS = {torch.float32: np.float32, torch.float64: np.float64}
@@ -46,26 +52,6 @@ def all_finite(t: Tensor) -> bool:
     if t.device.type == "cpu" and not t.requires_grad and t.dtype in NUMPY_FLOATS:
         return bool(np.isfinite(t.numpy()).all())
     return bool(torch.isfinite(t).all())
-
-
-def get_entry(tensordict: TensorDictBase, key: NestedKey, default=None):
-    """``tensordict.get(key, default)``, by the string lookup for a string key.
-
-    The per-step path reads several entries and writes one; the public ``get``
-    and ``set`` first work out the key's form. TorchRL's own step helpers
-    (``torchrl.envs.utils``) call the string methods directly, as here.
-    """
-    if type(key) is str:
-        return tensordict._get_str(key, default)
-    return tensordict.get(key, default)
-
-
-def set_entry(tensordict: TensorDictBase, key: NestedKey, value: Tensor) -> None:
-    """``tensordict.set(key, value)`` (validated as ``set`` does), see ``get_entry``."""
-    if type(key) is str:
-        tensordict._set_str(key, value, inplace=False, validated=False)
-    else:
-        tensordict.set(key, value)
 
 
 class IntrinsicRewardTransform(Transform):
@@ -323,7 +309,7 @@ class IntrinsicRewardTransform(Transform):
         if tensordict is None:
             reset = torch.ones(batch_shape, dtype=torch.bool)
         else:
-            reset = _get_reset(self.reset_key, tensordict)
+            reset = get_reset(self.reset_key, tensordict)
             if reset.numel() != batch_shape.numel():
                 if not reset.all():
                     raise RuntimeError(

@@ -31,15 +31,28 @@ def window_divergence(
     ``n`` once full).
 
     Args:
-        window: ``[N, W, d]``; columns ``[:x_dim]`` are ``x``, the rest ``y``.
-        lengths: ``[N]``.
-        x_dim: size of ``x = concat(s_t, a_t)``.
-        divergence: an estimator with the signature of
-            :func:`torchrl_maxconddiv.ccsd`.
-        **kwargs: passed to ``divergence`` (``sigma``, ``sigma_y``).
+        window (Tensor): ``[N, W, d]``, left-aligned; columns ``[:x_dim]`` are
+            ``x``, the rest ``y``.
+        lengths (Tensor): ``[N]``, int64.
+        x_dim (int): size of ``x = concat(s_t, a_t)``.
+        divergence (Callable): an estimator with the signature of
+            :func:`torchrl_maxconddiv.ccsd`, ``divergence(x_f, y_f, x_c, y_c,
+            **kwargs)``.
+        **kwargs: passed to ``divergence`` (e.g. ``sigma``, ``sigma_y``).
 
     Returns:
         ``[N]``, in the window's dtype.
+
+    Examples:
+        >>> from torchrl_maxconddiv import ccsd
+        >>> window = torch.randn(2, 6, 5, dtype=torch.float64)
+        >>> lengths = torch.tensor([6, 1])
+        >>> reward = window_divergence(window, lengths, 3, ccsd, sigma=1.0)
+        >>> bool(reward[0] == ccsd(*window[0, :3].split([3, 2], -1),
+        ...                        *window[0, 3:].split([3, 2], -1)))
+        True
+        >>> float(reward[1])
+        0.0
     """
     out = window.new_zeros(window.shape[0])
     for n in torch.unique(lengths[lengths >= 2]).tolist():
@@ -51,3 +64,57 @@ def window_divergence(
             x[:, :half], y[:, :half], x[:, half:], y[:, half:], **kwargs
         )
     return out
+
+
+def ring_push(
+    window: Tensor,
+    anchor: Tensor,
+    start: Tensor,
+    length: Tensor,
+    z: Tensor,
+    active: Tensor | None = None,
+) -> None:
+    """Appends ``z`` (``[N, d]``) to ring-buffer windows, in place.
+
+    The layout of :class:`~torchrl_maxconddiv.incremental.SlidingState`:
+    ``window`` ``[N, d, W]`` holds each transition minus ``anchor`` ``[N, d]``
+    (the first transition of the episode), ``start`` ``[N]`` is the slot of the
+    oldest one and ``length`` ``[N]`` their number; beyond ``W`` the oldest is
+    dropped. Envs outside ``active`` (``[N]`` bool) are left as they are. The
+    same arithmetic as the incremental step's push, so that both hold the same
+    numbers.
+
+    Examples:
+        >>> window, anchor = torch.zeros(1, 2, 3), torch.zeros(1, 2)
+        >>> start = torch.zeros(1, dtype=torch.long)
+        >>> length = torch.zeros(1, dtype=torch.long)
+        >>> for t in range(4):
+        ...     ring_push(window, anchor, start, length, torch.full((1, 2), float(t)))
+        >>> ring_view(window, anchor, start, length)[0][0, :, 0].tolist()
+        [1.0, 2.0, 3.0]
+    """
+    width = window.shape[-1]
+    z = z.to(window.dtype)
+    if active is None:
+        active = torch.ones_like(length, dtype=torch.bool)
+    full = active & (length == width)
+    length_1 = length - full.long()
+    start_1 = (start + full.long()) % width
+    anchor.copy_(torch.where((active & (length_1 == 0))[:, None], z, anchor))
+    slot_p = (start_1 + length_1) % width
+    row_p = slot_p[:, None, None].expand(-1, window.shape[1], 1)
+    kept = window.gather(2, row_p)[..., 0]
+    window.scatter_(2, row_p, torch.where(active[:, None], z - anchor, kept)[..., None])
+    start.copy_(start_1)
+    length.copy_(length_1 + active.long())
+
+
+def ring_view(
+    window: Tensor, anchor: Tensor, start: Tensor, length: Tensor
+) -> tuple[Tensor, Tensor]:
+    """The ring-buffer windows oldest-first, ``[N, W, d]`` (left-aligned, see
+    :func:`window_divergence`), and their lengths."""
+    dim, width = window.shape[1:]
+    slots = (start[:, None] + torch.arange(width, device=start.device)) % width
+    index = slots[:, None].expand(-1, dim, -1)
+    return window.gather(2, index).mT + anchor[:, None], length
