@@ -48,3 +48,41 @@ def test_get_reset_reads_the_mask_or_all_true():
     nested = TensorDict({"agents": {"_reset": mask}}, batch_size=[2])
     got = _compat.get_reset(("agents", "_reset"), nested)
     assert got.reshape(-1).tolist() == [True, False]
+
+
+class TestExactResumeNames:
+    def test_collector_carrier_round_trip(self):
+        from torchrl.collectors import Collector
+        from torchrl.envs import GymEnv
+
+        collector = Collector(
+            GymEnv("Pendulum-v1"), None, frames_per_batch=4, total_frames=8
+        )
+        batch = next(iter(collector))
+        carrier = _compat.collector_carrier(collector)
+        torch.testing.assert_close(
+            carrier["observation"], batch["next", "observation"][-1]
+        )
+        other = carrier.clone().apply(lambda t: t * 0 if t.is_floating_point() else t)
+        _compat.set_collector_carrier(collector, other)
+        assert _compat.collector_carrier(collector) is other
+        collector.shutdown()
+
+    def test_gym_env_state_continues_exactly(self):
+        from torchrl.envs import GymEnv
+
+        env = GymEnv("MountainCar-v0")
+        inner = _compat.gym_env_of(env)
+        assert type(inner.unwrapped).__name__ == "MountainCarEnv"
+        inner.reset(seed=3)
+        assert "_np_random" in vars(inner.unwrapped)  # gymnasium's generator
+        saved = _compat.gym_env_state(inner)
+        actions = [2, 2, 0, 1, 2]
+        first = [inner.step(a)[0] for a in actions]
+        draw = inner.unwrapped.np_random.random()
+        _compat.load_gym_env_state(inner, saved)
+        again = [inner.step(a)[0] for a in actions]
+        assert inner.unwrapped.np_random.random() == draw  # the generator too
+        assert any((a != first[0]).any() for a in first[1:])  # it moves
+        for a, b in zip(first, again, strict=True):
+            assert (a == b).all()

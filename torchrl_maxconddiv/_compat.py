@@ -7,6 +7,13 @@ instead of code spread over the package.
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
@@ -14,7 +21,17 @@ from torch import Tensor
 from torchrl.envs.transforms import RNDTransform
 from torchrl.envs.transforms.utils import _get_reset
 
-__all__ = ["get_entry", "get_reset", "rnd_init_statistics", "set_entry"]
+__all__ = [
+    "collector_carrier",
+    "get_entry",
+    "get_reset",
+    "gym_env_of",
+    "gym_env_state",
+    "load_gym_env_state",
+    "rnd_init_statistics",
+    "set_collector_carrier",
+    "set_entry",
+]
 
 
 def get_entry(tensordict: TensorDictBase, key: NestedKey, default=None):
@@ -54,3 +71,79 @@ def rnd_init_statistics(transform: RNDTransform, observation_dim: int) -> None:
     (``RNDTransform._maybe_init_rms``).
     """
     transform._maybe_init_rms(torch.zeros(observation_dim))
+
+
+# ---------------------------------------------------------------- exact resume
+def collector_carrier(collector: Any) -> TensorDictBase:
+    """The tensordict a TorchRL ``Collector`` carries to its next step
+    (``Collector._carrier``: observations, episode sums, step counts), which
+    ``Collector.state_dict`` does not save."""
+    return collector._carrier
+
+
+def set_collector_carrier(collector: Any, carrier: TensorDictBase) -> None:
+    """Puts back :func:`collector_carrier` (``Collector._carrier``)."""
+    collector._carrier = carrier
+
+
+def gym_env_of(env: Any) -> gym.Env:
+    """The gymnasium env inside a TorchRL ``GymEnv`` (``GymEnv._env``)."""
+    return env._env
+
+
+_PLAIN = (bool, int, float, str, bytes, type(None), np.ndarray, np.generic)
+
+
+def _is_plain(value: Any) -> bool:
+    if isinstance(value, (tuple, list)):
+        return all(_is_plain(v) for v in value)
+    return isinstance(value, _PLAIN)
+
+
+def _layers(env: gym.Env) -> list[gym.Env]:
+    layers = [env]
+    while isinstance(layers[-1], gym.Wrapper):
+        layers.append(layers[-1].env)
+    return layers
+
+
+def gym_env_state(env: gym.Env) -> dict[str, Any]:
+    """Everything a gymnasium env needs to continue exactly where it is.
+
+    For the env and each of its wrappers: every attribute that is a plain value
+    (numbers, strings, arrays, tuples of them: MountainCar's ``state``, the
+    maze's position, ``TimeLimit``'s step count) and the random generator
+    ``_np_random``; for a MuJoCo env, a copy of its ``MjData`` (positions,
+    velocities, warm start, derived quantities: all of it). Restore with
+    :func:`load_gym_env_state` on an env built the same way.
+    """
+    layers = []
+    for layer in _layers(env):
+        attrs = {k: copy.deepcopy(v) for k, v in vars(layer).items() if _is_plain(v)}
+        rng = vars(layer).get("_np_random")  # gymnasium's private generator
+        if isinstance(rng, np.random.Generator):
+            attrs["_np_random"] = copy.deepcopy(rng)
+        layers.append({"type": type(layer).__qualname__, "attrs": attrs})
+    data = getattr(env.unwrapped, "data", None)
+    mujoco_data = None
+    if type(data).__name__ == "MjData":
+        mujoco_data = copy.copy(data)
+    return {"layers": layers, "mujoco_data": mujoco_data}
+
+
+def load_gym_env_state(env: gym.Env, state: Mapping[str, Any]) -> None:
+    """Puts back a :func:`gym_env_state` into an env built the same way."""
+    layers = _layers(env)
+    saved = state["layers"]
+    kinds = [type(layer).__qualname__ for layer in layers]
+    if kinds != [layer["type"] for layer in saved]:
+        raise RuntimeError(
+            f"the env's wrappers {kinds} differ from the saved ones "
+            f"{[layer['type'] for layer in saved]}."
+        )
+    for layer, entry in zip(layers, saved, strict=True):
+        for key, value in entry["attrs"].items():
+            setattr(layer, key, copy.deepcopy(value))
+    if state["mujoco_data"] is not None:
+        unwrapped = env.unwrapped
+        mujoco.mj_copyData(unwrapped.data, unwrapped.model, state["mujoco_data"])

@@ -39,9 +39,9 @@ from torchrl.envs import (
 )
 from torchrl.envs.utils import RandomPolicy
 
+from torchrl_maxconddiv._compat import gym_env_of, gym_env_state, load_gym_env_state
 from torchrl_maxconddiv.envs import env_facts, make_env
 from torchrl_maxconddiv.trainers.config import RunConfig
-from torchrl_maxconddiv.trainers.resume import gym_env_state, load_gym_env_state
 from torchrl_maxconddiv.trainers.rewards import make_reward
 from torchrl_maxconddiv.transforms import RoundTransform
 
@@ -88,7 +88,7 @@ class ResumableEnv(TransformedEnv):
     @property
     def gym_env(self) -> gym.Env:
         """The gymnasium env inside (``make_env``'s ``GymEnv``)."""
-        return self.base_env.base_env._env
+        return gym_env_of(self.base_env.base_env)
 
     def get_exact_state(self) -> dict[str, Any]:
         """This sub-env's state: gymnasium's and ``make_env``'s transforms'."""
