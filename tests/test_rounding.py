@@ -88,7 +88,7 @@ class TestRoundTransform:
             DriftEnv(max_steps=50), Compose(RoundTransform(2), transform)
         )
         data = env.rollout(12, uniform_policy(1, scale=0.05))
-        assert transform._window_len.item() == 6
+        assert transform.window_state["length"].item() == 6
         got = data["next", "intrinsic_reward"].squeeze(-1).double().numpy()
         inputs = [
             data["observation"],
