@@ -47,18 +47,20 @@ def joint_csd_reference(xf, yf, xc, yc, sigma, sigma_y=None):
     return math.log(g_ff.sum()) + math.log(g_cc.sum()) - 2.0 * math.log(g_fc.sum())
 
 
-def window_rewards(obs, action, next_obs, done, tau, sigma, sigma_y=None):
-    """The MaxCondDiv reward of each step of ONE env's trajectory, by a plain loop.
+def windowed(divergence, obs, action, next_obs, done, tau):
+    """``divergence(xf, yf, xc, yc)`` of each step's window of ONE env's
+    trajectory, by a plain loop.
 
     ``obs``, ``action``, ``next_obs``: ``[T, ...]`` arrays of the rollout's own
     triplets; ``done``: ``[T]``. The window holds the last <= 2 tau transitions
-    of the episode; former = oldest n // 2, current = the rest; 0 while n < 2;
-    emptied after a done step.
+    of the episode, ``x = (s_t, a_t)``, ``y = s_{t+1}``; former = oldest n // 2,
+    current = the rest; 0 while n < 2; emptied after a done step.
     """
     t_len = len(obs)
-    obs = np.asarray(obs, dtype=np.float64).reshape(t_len, -1)
-    action = np.asarray(action, dtype=np.float64).reshape(t_len, -1)
-    next_obs = np.asarray(next_obs, dtype=np.float64).reshape(t_len, -1)
+    obs, action, next_obs = (
+        np.asarray(v, dtype=np.float64).reshape(t_len, -1)
+        for v in (obs, action, next_obs)
+    )
     window, rewards = [], []
     for t in range(t_len):
         window.append((np.concatenate([obs[t], action[t]]), next_obs[t]))
@@ -70,37 +72,27 @@ def window_rewards(obs, action, next_obs, done, tau, sigma, sigma_y=None):
             x = np.stack([w[0] for w in window])
             y = np.stack([w[1] for w in window])
             h = n // 2
-            rewards.append(ccsd_reference(x[:h], y[:h], x[h:], y[h:], sigma, sigma_y))
+            rewards.append(divergence(x[:h], y[:h], x[h:], y[h:]))
         if bool(np.asarray(done[t]).any()):
             window = []
     return np.asarray(rewards)
+
+
+def window_rewards(obs, action, next_obs, done, tau, sigma, sigma_y=None):
+    """The MaxCondDiv reward of each step of ONE env's trajectory (:func:`windowed`
+    with :func:`ccsd_reference`)."""
+
+    def divergence(xf, yf, xc, yc):
+        return ccsd_reference(xf, yf, xc, yc, sigma, sigma_y)
+
+    return windowed(divergence, obs, action, next_obs, done, tau)
 
 
 def window_joint_rewards(obs, action, next_obs, done, tau, sigma, sigma_y=None):
-    """The MaxJDiv reward of each step of ONE env's trajectory, by a plain loop.
+    """The MaxJDiv reward of each step of ONE env's trajectory (:func:`windowed`
+    with :func:`joint_csd_reference`)."""
 
-    The window semantics of :func:`window_rewards` (last <= 2 tau transitions
-    of the episode; former = oldest n // 2, current = the rest; 0 while n < 2;
-    emptied after a done step), with :func:`joint_csd_reference` on each window.
-    """
-    t_len = len(obs)
-    obs = np.asarray(obs, dtype=np.float64).reshape(t_len, -1)
-    action = np.asarray(action, dtype=np.float64).reshape(t_len, -1)
-    next_obs = np.asarray(next_obs, dtype=np.float64).reshape(t_len, -1)
-    window, rewards = [], []
-    for t in range(t_len):
-        window.append((np.concatenate([obs[t], action[t]]), next_obs[t]))
-        window = window[-2 * tau :]
-        n = len(window)
-        if n < 2:
-            rewards.append(0.0)
-        else:
-            x = np.stack([w[0] for w in window])
-            y = np.stack([w[1] for w in window])
-            h = n // 2
-            rewards.append(
-                joint_csd_reference(x[:h], y[:h], x[h:], y[h:], sigma, sigma_y)
-            )
-        if bool(np.asarray(done[t]).any()):
-            window = []
-    return np.asarray(rewards)
+    def divergence(xf, yf, xc, yc):
+        return joint_csd_reference(xf, yf, xc, yc, sigma, sigma_y)
+
+    return windowed(divergence, obs, action, next_obs, done, tau)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 from envs_for_tests import DriftEnv
+from reference import windowed
 from tensordict import TensorDict
 from test_estimators import cmmd_reference, kl_reference
 from torchrl.envs import SerialEnv, TransformedEnv
@@ -26,32 +27,6 @@ def kl_window_reference(xf, yf, xc, yc, k):
         return 0.0
     joint_f, joint_c = np.concatenate([xf, yf], 1), np.concatenate([xc, yc], 1)
     return kl_reference(joint_c, joint_f, k) - kl_reference(xc, xf, k)
-
-
-def windowed(divergence, obs, action, next_obs, done, tau):
-    """``divergence`` of each step's window of ONE env, by a plain loop: the
-    last <= 2 tau transitions of the episode; former = oldest n // 2, current
-    = the rest; 0 while n < 2; emptied after a done step."""
-    t_len = len(obs)
-    obs, action, next_obs = (
-        np.asarray(v, dtype=np.float64).reshape(t_len, -1)
-        for v in (obs, action, next_obs)
-    )
-    window, rewards = [], []
-    for t in range(t_len):
-        window.append((np.concatenate([obs[t], action[t]]), next_obs[t]))
-        window = window[-2 * tau :]
-        n = len(window)
-        if n < 2:
-            rewards.append(0.0)
-        else:
-            x = np.stack([w[0] for w in window])
-            y = np.stack([w[1] for w in window])
-            h = n // 2
-            rewards.append(divergence(x[:h], y[:h], x[h:], y[h:]))
-        if bool(np.asarray(done[t]).any()):
-            window = []
-    return np.asarray(rewards)
 
 
 REFERENCES = {

@@ -27,7 +27,11 @@ from numbers import Real
 import torch
 from torch import Tensor
 
-from torchrl_maxconddiv.functional import _check_inputs, _check_sigmas
+from torchrl_maxconddiv.functional import (
+    _check_inputs,
+    _check_sigmas,
+    log_gaussian_kernel,
+)
 
 __all__ = [
     "cmmd",
@@ -222,8 +226,7 @@ def cmmd(
         raise ValueError(f"lam must be finite and > 0, got {lam!r}.")
 
     def gram(a, b, s):
-        d2 = torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist").square()
-        return d2.mul(-0.5 / s**2).exp()
+        return log_gaussian_kernel(a, b, s).exp()
 
     def ridge_solve(k_self, right):
         eye = torch.eye(k_self.shape[-1], dtype=k_self.dtype, device=k_self.device)
