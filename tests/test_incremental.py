@@ -182,12 +182,13 @@ class TestCpuKernel:
         from torchrl_maxconddiv import _cpu_kernel
 
         calls = []
-        original = _cpu_kernel.step_and_end  # the kernel's entry from Python
-        monkeypatch.setattr(
-            _cpu_kernel,
-            "step_and_end",
-            lambda *a: calls.append(1) or original(*a),
-        )
+        for name in ("step_and_end", "step_and_end_serial"):  # entries from Python
+            original = getattr(_cpu_kernel, name)
+            monkeypatch.setattr(
+                _cpu_kernel,
+                name,
+                lambda *a, original=original: calls.append(1) or original(*a),
+            )
         z, _ = random_rollout(1, 3, 2, 1, seed=0)
         state = inc.init_state(1, 4, z.shape[-1])
         inc.step(state, z[:, 0], 3, 1.0, 1.0)
@@ -203,17 +204,76 @@ class TestCpuKernel:
         assert (expected.abs() > 100).any()
         torch.testing.assert_close(got, expected, rtol=1e-6, atol=1e-9)
 
-    def test_parallel_chunks_equal_serial(self):
+    def test_parallel_chunks_equal_serial(self, monkeypatch):
+        from torchrl_maxconddiv import _cpu_kernel
+
         z, done = random_rollout(5, 150, 3, 2, seed=12, p_done=0.03, p_jump=0.03)
+        calls = []
+        parallel_entry = _cpu_kernel.step_and_end
+        monkeypatch.setattr(
+            _cpu_kernel,
+            "step_and_end",
+            lambda *a: calls.append(a[-1]) or parallel_entry(*a),
+        )
         threads = torch.get_num_threads()
         try:
             torch.set_num_threads(1)
             serial = incremental_rewards(z, done, 5, 12, 1.0, 1.0)
+            assert calls == []
             torch.set_num_threads(2)
+            monkeypatch.setattr(_cpu_kernel, "WORK_PER_THREAD", 1)  # any work
             parallel = incremental_rewards(z, done, 5, 12, 1.0, 1.0)
         finally:
             torch.set_num_threads(threads)
+        assert calls and set(calls) == {2}  # two chunks ran
         assert torch.equal(serial, parallel)  # same arithmetic per env
+
+    @pytest.mark.parametrize(
+        "n_envs, width, dim, torch_threads, expected",
+        [
+            (4, 400, 8, 2, 1),  # a maze batch: too little work for a thread
+            (64, 400, 40, 2, 2),  # 64 HalfCheetah envs: enough for two
+            (64, 400, 40, 1, 1),  # the caller's torch setting caps it
+            (1, 5000, 400, 2, 1),  # one env: one chunk, whatever the work
+        ],
+    )
+    def test_threads_are_chosen_from_the_work(
+        self, n_envs, width, dim, torch_threads, expected
+    ):
+        from torchrl_maxconddiv import _cpu_kernel
+
+        stepper = inc.KernelStepper(inc.init_state(n_envs, width, dim))
+        threads = torch.get_num_threads()
+        torch.set_num_threads(torch_threads)
+        try:
+            chosen = stepper._threads()
+        finally:
+            torch.set_num_threads(threads)
+        assert chosen == min(expected, _cpu_kernel.max_threads())
+
+    def test_small_steps_start_no_numba_threads(self):
+        # A 4-env batch steps in the calling thread (the serial twin), so the
+        # parallel entry, which would start numba's threads, is never called.
+        import subprocess
+        import sys
+
+        code = (
+            "import torch, numba\n"
+            "torch.set_num_threads(2)\n"
+            "from torchrl_maxconddiv import incremental as inc\n"
+            "s = inc.KernelStepper(inc.init_state(4, 40, 6))\n"
+            "for _ in range(50):\n"
+            "    s(torch.randn(4, 6, dtype=torch.float64), 3, 1.0, 1.0)\n"
+            "try:\n"
+            "    numba.threading_layer()\n"
+            "    print('started')\n"
+            "except ValueError:\n"
+            "    print('none')\n"
+        )
+        out = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, check=True
+        )
+        assert out.stdout.strip() == "none"
 
     def test_backends_continue_each_other(self):
         z, done = random_rollout(3, 200, 3, 2, seed=13, p_done=0.03, p_jump=0.05)
@@ -343,7 +403,11 @@ class TestCpuKernel:
         assert np.isnan(out3[:, :lo]).all() and np.isnan(out3[:, hi:]).all()
 
     @pytest.mark.parametrize("threads", [1, 2])
-    def test_step_trajectory_equals_stepping_and_the_exact_rewards(self, threads):
+    def test_step_trajectory_equals_stepping_and_the_exact_rewards(
+        self, threads, monkeypatch
+    ):
+        from torchrl_maxconddiv import _cpu_kernel
+
         # MaxCondDivPostProc's path: T steps of every env in one call
         z, done = random_rollout(3, 90, 3, 2, seed=23, p_done=0.04, p_jump=0.05)
         width = 10
@@ -351,6 +415,7 @@ class TestCpuKernel:
         stepped = inc.KernelStepper(inc.init_state(3, width, z.shape[-1]))
         previous = torch.get_num_threads()
         torch.set_num_threads(threads)
+        monkeypatch.setattr(_cpu_kernel, "WORK_PER_THREAD", 1)  # threads as set
         try:
             got = np.concatenate(  # two batches: the state carries over
                 [

@@ -763,31 +763,73 @@ def prepare_step(z, s_t, a_t, s_next, step_mask, ended, active, ends):
     return READY
 
 
+@njit(cache=True, error_model="numpy")
+def _end_windows(length, ends, reward):
+    """Empties the windows of ``ends``; whether every reward is finite."""
+    finite = True
+    for n in range(ends.shape[0]):
+        if ends[n]:
+            length[n] = 0
+        finite &= math.isfinite(reward[n])
+    return finite
+
+
 @njit(cache=True, error_model="numpy", parallel=True)
 def step_and_end(
     state, z, active, ends, x_dim, sigma, sigma_y, rtol, reward, refreshed, n_chunks
 ):
-    """:func:`step_kernel` of the ``active`` envs (split into ``n_chunks``
-    parallel chunks if more than one: same arithmetic per env, bit-identical),
-    then empties the windows of ``ends``; returns whether every reward is
-    finite (never not, from finite inputs). The one parallel per-step entry:
-    numba starts its threads only when a parallel function is called from
-    Python, so it must not be called from other jitted code.
+    """:func:`step_kernel` of the ``active`` envs, split into ``n_chunks``
+    parallel chunks (same arithmetic per env, bit-identical), then empties the
+    windows of ``ends``; returns whether every reward is finite (never not,
+    from finite inputs). The parallel per-step entry: numba starts its
+    threads only when a parallel function is called from Python, so it must
+    not be called from other jitted code; one chunk takes
+    :func:`step_and_end_serial`, which starts none.
     """
     n_envs = z.shape[0]
-    length = state[4]
     out = (reward, refreshed)
-    if n_chunks > 1:
-        for c in prange(n_chunks):
-            lo, hi = c * n_envs // n_chunks, (c + 1) * n_envs // n_chunks
-            step_kernel(state, z, active, x_dim, sigma, sigma_y, rtol, out, lo, hi)
-    else:
-        step_kernel(state, z, active, x_dim, sigma, sigma_y, rtol, out, 0, n_envs)
+    for c in prange(n_chunks):
+        lo, hi = c * n_envs // n_chunks, (c + 1) * n_envs // n_chunks
+        step_kernel(state, z, active, x_dim, sigma, sigma_y, rtol, out, lo, hi)
+    return _end_windows(state[4], ends, reward)
+
+
+@njit(cache=True, error_model="numpy")
+def step_and_end_serial(
+    state, z, active, ends, x_dim, sigma, sigma_y, rtol, reward, refreshed, n_chunks
+):
+    """:func:`step_and_end` in the calling thread (``n_chunks`` is ignored)."""
+    out = (reward, refreshed)
+    step_kernel(state, z, active, x_dim, sigma, sigma_y, rtol, out, 0, z.shape[0])
+    return _end_windows(state[4], ends, reward)
+
+
+@njit(cache=True, error_model="numpy")
+def _trajectory_chunk(
+    state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, lo, hi
+):
+    """Envs ``lo:hi`` of :func:`trajectory_step` through all ``T`` steps."""
+    steps, n_envs = z.shape[0], z.shape[1]
+    length = state[4]
+    active = np.ones(n_envs, dtype=np.bool_)
+    step_refreshed = np.empty(n_envs, dtype=np.int64)
+    for n in range(lo, hi):
+        refreshed[n] = 0
+    for t in range(steps):
+        out = (reward[t], step_refreshed)
+        step_kernel(state, z[t], active, x_dim, sigma, sigma_y, rtol, out, lo, hi)
+        for n in range(lo, hi):
+            refreshed[n] += step_refreshed[n]
+            if done[t, n]:
+                length[n] = 0
+
+
+@njit(cache=True, error_model="numpy")
+def _all_finite(reward):
     finite = True
-    for n in range(n_envs):
-        if ends[n]:
-            length[n] = 0
-        finite &= math.isfinite(reward[n])
+    for t in range(reward.shape[0]):
+        for n in range(reward.shape[1]):
+            finite &= math.isfinite(reward[t, n])
     return finite
 
 
@@ -801,29 +843,34 @@ def trajectory_step(
     ``reward`` ``[T, N]`` gets the rewards, ``refreshed`` ``[N]`` the rows
     recomputed in all. The envs are split into ``n_chunks`` parallel chunks,
     each stepping its envs through all ``T`` steps (their state stays in that
-    core's cache). Returns whether every reward is finite.
+    core's cache). Returns whether every reward is finite. One chunk takes
+    :func:`trajectory_step_serial`.
     """
-    steps, n_envs = z.shape[0], z.shape[1]
-    length = state[4]
-    active = np.ones(n_envs, dtype=np.bool_)
-    step_refreshed = np.empty(n_envs, dtype=np.int64)  # chunks: disjoint slices
+    n_envs = z.shape[1]
     for c in prange(n_chunks):
         lo = c * n_envs // n_chunks
         hi = (c + 1) * n_envs // n_chunks
-        for n in range(lo, hi):
-            refreshed[n] = 0
-        for t in range(steps):
-            out = (reward[t], step_refreshed)
-            step_kernel(state, z[t], active, x_dim, sigma, sigma_y, rtol, out, lo, hi)
-            for n in range(lo, hi):
-                refreshed[n] += step_refreshed[n]
-                if done[t, n]:
-                    length[n] = 0
-    finite = True
-    for t in range(steps):
-        for n in range(n_envs):
-            finite &= math.isfinite(reward[t, n])
-    return finite
+        _trajectory_chunk(
+            state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, lo, hi
+        )
+    return _all_finite(reward)
+
+
+@njit(cache=True, error_model="numpy")
+def trajectory_step_serial(
+    state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, n_chunks
+):
+    """:func:`trajectory_step` in the calling thread (``n_chunks`` is ignored)."""
+    _trajectory_chunk(
+        state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, 0, z.shape[1]
+    )
+    return _all_finite(reward)
+
+
+#: Window entries (``envs * 2 tau * d``, times the steps of a trajectory) one
+#: kernel thread must have to step before a second one starts
+#: (``benchmarks/kernel_threads.py`` measures where two threads pay).
+WORK_PER_THREAD = 200_000
 
 
 def max_threads() -> int:
@@ -929,7 +976,7 @@ class KernelStepper:
         inputs = (z.contiguous().numpy(), active, self._no_ends)
         # (finiteness is the caller's to check, as for the torch step)
         self._launch(
-            step_and_end,
+            "step",
             inputs,
             x_dim,
             sigma,
@@ -992,7 +1039,7 @@ class KernelStepper:
         reward = np.empty(n_envs)
         x_dim = s_t.shape[1] + a_t.shape[1]
         inputs = (z, self._active, self._ends)
-        if not self._launch(step_and_end, inputs, x_dim, sigma, sigma_y, rtol, reward):
+        if not self._launch("step", inputs, x_dim, sigma, sigma_y, rtol, reward):
             raise _nonfinite_reward()
         return reward
 
@@ -1029,24 +1076,32 @@ class KernelStepper:
         done_t = done.to(device="cpu", dtype=torch.bool).T.contiguous().numpy()
         reward = np.empty(zt.shape[:2])
         inputs = (zt, done_t)
-        if not self._launch(
-            trajectory_step, inputs, x_dim, sigma, sigma_y, rtol, reward
-        ):
+        if not self._launch("trajectory", inputs, x_dim, sigma, sigma_y, rtol, reward):
             raise _nonfinite_reward()
         return np.ascontiguousarray(reward.T)
 
-    def _threads(self) -> int:
-        """Threads for this step: torch's intra-op setting, at most one per env."""
-        threads = min(torch.get_num_threads(), self._n_envs, self._max_threads)
+    def _threads(self, steps: int = 1) -> int:
+        """Threads for ``steps`` steps: torch's intra-op setting, at most one per
+        env, and one per :data:`WORK_PER_THREAD` of window entries stepped
+        (``steps * N * 2 tau * d``): below that, starting numba's threads
+        costs more than it saves, and its OpenMP threads spin on a core
+        after each call."""
+        by_work = steps * self._arrays[0].size // WORK_PER_THREAD
+        threads = min(torch.get_num_threads(), self._n_envs, self._max_threads, by_work)
         if threads > 1:
             set_threads(threads)
-        return threads
+        return max(threads, 1)
 
     def _launch(self, kernel, inputs, x_dim, sigma, sigma_y, rtol, reward) -> bool:
         """``kernel(state arrays, *inputs, scalars, reward, refreshed, threads)``:
-        the argument order of the parallel kernels (the state arrays as one
-        tuple)."""
-        return kernel(
+        the argument order of the kernels (the state arrays as one tuple).
+        ``kernel`` is ``"step"`` or ``"trajectory"``; one thread takes the
+        serial twin, which starts no numba threads."""
+        steps = inputs[0].shape[0] if kernel == "trajectory" else 1
+        threads = self._threads(steps)
+        name = {"step": "step_and_end", "trajectory": "trajectory_step"}[kernel]
+        entry = globals()[name if threads > 1 else name + "_serial"]
+        return entry(
             self._arrays,
             *inputs,
             int(x_dim),
@@ -1055,5 +1110,5 @@ class KernelStepper:
             float(rtol),
             reward,
             self._refreshed,
-            self._threads(),
+            threads,
         )
