@@ -105,6 +105,14 @@ class DQNConfig(RunConfig):
     loss_function: Literal["smooth_l1", "l2"] = "smooth_l1"
     #: Gradient norm clipping.
     max_grad_norm: float = 10.0
+    #: How each batch's gradient steps run. ``"fast"``: one replay-buffer draw
+    #: for all of them (the same indices as one draw per step), the TD(0) loss
+    #: of :class:`~torchrl.objectives.DQNLoss` on plain tensors, a fused Adam
+    #: and one foreach update of the target parameters. ``"reference"``: one
+    #: draw and one ``DQNLoss`` call per step, per-tensor Adam and
+    #: :class:`~torchrl.objectives.SoftUpdate`. Same results up to float
+    #: rounding; ``benchmarks/training.py`` times both.
+    update_path: Literal["fast", "reference"] = "fast"
 
     @property
     def algorithm(self) -> str:
@@ -150,6 +158,7 @@ def check_dqn_config(config: DQNConfig) -> None:
     check_number("target_tau", config.target_tau, high=1.0, closed="(]")
     check_choice("loss_function", config.loss_function, ("smooth_l1", "l2"))
     check_positive("max_grad_norm", config.max_grad_norm)
+    check_choice("update_path", config.update_path, ("fast", "reference"))
 
 
 def train_dqn(
@@ -247,31 +256,23 @@ def build_dqn(config: DQNConfig, env: EnvBase) -> Algorithm:
     )
     loss_module.make_value_estimator(gamma=config.gamma)
     target_updater = SoftUpdate(loss_module, tau=config.target_tau)
-    optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.lr)
+    fast = config.update_path == "fast"
+    optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.lr, fused=fast)
 
     # The replay buffer (uniform sampling).
-    buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(config.buffer_size), batch_size=config.batch_size
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size))
+    steps = (fast_dqn_steps if fast else reference_dqn_steps)(
+        config, actor, loss_module, target_updater, optimizer
     )
 
     def update(batch, frames: int) -> dict[str, float]:
         buffer.extend(batch.reshape(-1))
         # Gradient steps, once the random warm-up frames are in the buffer.
-        losses = []
-        if frames > config.init_random_frames:
-            for _ in range(config.updates_per_batch):
-                sample = buffer.sample()
-                loss = loss_module(sample)["loss"]
-                optimizer.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(loss_module.parameters(), config.max_grad_norm)
-                optimizer.step()
-                target_updater.step()
-                losses.append(loss.detach())
+        extra = {}
+        if frames > config.init_random_frames and config.updates_per_batch:
+            extra["train/loss"] = steps(buffer).mean().item()
         egreedy.step(batch.numel())
-        extra = {"train/epsilon": egreedy.eps.item()}
-        if losses:
-            extra["train/loss"] = torch.stack(losses).mean().item()
+        extra["train/epsilon"] = egreedy.eps.item()
         return extra
 
     return Algorithm(
@@ -286,3 +287,89 @@ def build_dqn(config: DQNConfig, env: EnvBase) -> Algorithm:
         },
         collector_kwargs={"init_random_frames": config.init_random_frames},
     )
+
+
+def reference_dqn_steps(config, actor, loss_module, target_updater, optimizer):
+    """``steps(buffer) -> losses``: the gradient steps of one batch, TorchRL's way.
+
+    One ``buffer.sample`` and one :class:`~torchrl.objectives.DQNLoss` call per
+    step, then the optimiser and :class:`~torchrl.objectives.SoftUpdate`.
+    """
+
+    def steps(buffer) -> torch.Tensor:
+        losses = []
+        for _ in range(config.updates_per_batch):
+            sample = buffer.sample(config.batch_size)
+            loss = loss_module(sample)["loss"]
+            optimizer.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(loss_module.parameters(), config.max_grad_norm)
+            optimizer.step()
+            target_updater.step()
+            losses.append(loss.detach())
+        return torch.stack(losses)
+
+    return steps
+
+
+def fast_dqn_steps(config, actor, loss_module, target_updater, optimizer):
+    """``steps(buffer) -> losses``: the same gradient steps as
+    :func:`reference_dqn_steps`, with fewer operations per step.
+
+    The buffer is sampled once for all steps: a uniform sampler draws
+    ``updates * batch_size`` indices from the generator exactly as
+    ``updates`` draws of ``batch_size`` do, and the storage does not change
+    in between. Each step computes ``DQNLoss``'s TD(0) loss (not double DQN)
+    on tensors: ``Q(s)[a]`` against ``r + gamma * (1 - terminated) *
+    max_a' Q_target(s')``, the Q-network called directly with the loss
+    module's online parameters (the actor's own) and, through
+    :func:`torch.func.functional_call`, with its target parameters, which one
+    foreach ``lerp_`` moves toward the online ones as ``SoftUpdate`` does.
+    """
+    if loss_module.double_dqn:
+        raise ValueError("update_path='fast' computes DQN's loss, not double DQN's.")
+    q_net = actor[0].module
+    in_key = actor.in_keys[0]
+    prefix = ("module", "0", "module")  # the Q-network inside the actor
+    online = loss_module.value_network_params.data
+    target = loss_module.target_value_network_params
+    target_q = {
+        ".".join(key[len(prefix) :]): value
+        for key, value in target.items(True, True)
+        if key[: len(prefix)] == prefix
+    }
+    if len(target_q) != len(list(q_net.parameters())):
+        raise RuntimeError("the target parameters do not match the Q-network's.")
+    weight = 1 - target_updater.eps
+    gamma = loss_module.value_estimator.gamma
+    params = list(loss_module.parameters())
+    distance = {
+        "smooth_l1": nn.functional.smooth_l1_loss,
+        "l2": nn.functional.mse_loss,
+    }[config.loss_function]
+    n, size = config.updates_per_batch, config.batch_size
+
+    def steps(buffer) -> torch.Tensor:
+        sample = buffer.sample(n * size)
+        obs, action = sample.get(in_key), sample.get("action")
+        next_obs = sample.get(("next", in_key))
+        reward = sample.get(("next", "reward")).squeeze(-1)
+        not_terminated = (~sample.get(("next", "terminated"))).squeeze(-1).int()
+        losses = torch.empty(n)
+        for i in range(n):
+            rows = slice(i * size, (i + 1) * size)
+            with torch.no_grad():
+                next_q = torch.func.functional_call(q_net, target_q, next_obs[rows])
+                next_value = next_q.max(-1).values
+                td_target = reward[rows] + gamma * not_terminated[rows] * next_value
+            chosen = (q_net(obs[rows]) * action[rows]).sum(-1)
+            loss = distance(chosen, td_target)
+            optimizer.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(params, config.max_grad_norm, foreach=True)
+            optimizer.step()
+            target.data.lerp_(online, weight)
+            losses[i] = loss.detach()
+        return losses
+
+    return steps

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from tensordict.nn import NormalParamExtractor, TensorDictModule
@@ -43,6 +43,7 @@ from torchrl_maxconddiv.trainers.config import (
     ConfigError,
     RunConfig,
     check_bool,
+    check_choice,
     check_config,
     check_int,
     check_number,
@@ -102,6 +103,16 @@ class PPOConfig(RunConfig):
     hidden: int = 256
     #: Linear layers per network (Table 3 ``layer_num``), tanh between them.
     num_layers: int = 3
+    #: How the minibatch steps run. ``"fast"``: a fused Adam and a foreach
+    #: gradient clip over a parameter list made once; ``"reference"``: the
+    #: per-tensor Adam and ``clip_grad_norm_`` over ``loss.parameters()`` at
+    #: every step. Same results up to float rounding; ``benchmarks/training.py``
+    #: times both.
+    update_path: Literal["fast", "reference"] = "fast"
+    #: ``torch.compile`` the loss (``ClipPPOLoss`` forward). Its compilation
+    #: takes tens of seconds on a CPU and pays back only over long runs (see
+    #: ``docs/training.md``), so it is off by default.
+    compile: bool = False
 
     @property
     def algorithm(self) -> str:
@@ -138,6 +149,8 @@ def check_ppo_config(config: PPOConfig) -> None:
     check_bool("normalize_advantage", config.normalize_advantage)
     check_int("hidden", config.hidden, 1)
     check_int("num_layers", config.num_layers, 1)
+    check_choice("update_path", config.update_path, ("fast", "reference"))
+    check_bool("compile", config.compile)
 
 
 def train_ppo(
@@ -212,7 +225,25 @@ def build_ppo(config: PPOConfig, env: EnvBase) -> Algorithm:
         loss_critic_type="l2",
         normalize_advantage=config.normalize_advantage,
     )
-    optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.lr)
+    fast = config.update_path == "fast"
+    optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.lr, fused=fast)
+    params = list(loss_module.parameters())
+
+    def loss_of(minibatch):
+        out = loss_module(minibatch)
+        loss = out["loss_objective"] + out["loss_critic"]
+        if "loss_entropy" in out.keys():
+            loss = loss + out["loss_entropy"]
+        return loss, out.select(*_LOGGED, strict=False).detach()
+
+    if config.compile:
+        loss_of = torch.compile(loss_of)
+
+    def clip_gradients():
+        if fast:
+            nn.utils.clip_grad_norm_(params, config.max_grad_norm, foreach=True)
+        else:
+            nn.utils.clip_grad_norm_(loss_module.parameters(), config.max_grad_norm)
 
     # Minibatches: each epoch goes once through the batch, in a random order.
     frames_per_batch = config.frames_per_batch
@@ -230,15 +261,12 @@ def build_ppo(config: PPOConfig, env: EnvBase) -> Algorithm:
                 advantage(batch)
             buffer.extend(batch.reshape(-1))
             for minibatch in buffer:
-                out = loss_module(minibatch)
-                loss = out["loss_objective"] + out["loss_critic"]
-                if "loss_entropy" in out.keys():
-                    loss = loss + out["loss_entropy"]
+                loss, logged = loss_of(minibatch)
                 optimizer.zero_grad()
                 loss.backward()
-                nn.utils.clip_grad_norm_(loss_module.parameters(), config.max_grad_norm)
+                clip_gradients()
                 optimizer.step()
-                logs.append(out.select(*_LOGGED, strict=False).detach())
+                logs.append(logged)
         return {
             f"train/{key}": torch.stack([log[key] for log in logs]).mean().item()
             for key in logs[0].keys()

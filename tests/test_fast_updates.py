@@ -1,0 +1,215 @@
+"""The fast update paths of the trainers against TorchRL's losses and the
+plain formulas (``update_path="fast"`` vs ``"reference"``)."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_maxconddiv.trainers import ConfigError, DQNConfig
+from torchrl_maxconddiv.trainers.dqn import build_dqn, fast_dqn_steps
+from torchrl_maxconddiv.trainers.train_env import make_train_env
+
+
+def random_dqn_batch(n: int, gen: torch.Generator, p_terminated=0.2) -> TensorDict:
+    """Transitions in MountainCar's layout (normalised 2-d observations, 3
+    one-hot actions), drawn at random: no env needed."""
+    action = torch.nn.functional.one_hot(torch.randint(3, (n,), generator=gen), 3)
+    terminated = torch.rand(n, 1, generator=gen) < p_terminated
+    return TensorDict(
+        {
+            "observation_norm": 2 * torch.rand(n, 2, generator=gen) - 1,
+            "action": action,
+            "next": {
+                "observation_norm": 2 * torch.rand(n, 2, generator=gen) - 1,
+                "reward": torch.randn(n, 1, generator=gen),
+                "terminated": terminated,
+                "done": terminated | (torch.rand(n, 1, generator=gen) < 0.1),
+            },
+        },
+        batch_size=[n],
+    )
+
+
+@pytest.fixture(scope="module")
+def mountaincar_env():
+    env = make_train_env(DQNConfig(env="mountaincar", num_envs=2))
+    yield env
+    env.close()
+
+
+def built_dqn(env, seed=0, **options):
+    torch.manual_seed(seed)
+    config = DQNConfig(env="mountaincar", num_envs=2, **options)
+    return config, build_dqn(config, env)
+
+
+@pytest.mark.parametrize("loss_function", ["smooth_l1", "l2"])
+def test_fast_dqn_loss_is_dqnlosss_and_the_td0_formula(mountaincar_env, loss_function):
+    config, algorithm = built_dqn(
+        mountaincar_env, update_path="fast", loss_function=loss_function
+    )
+    loss_module = algorithm.state["loss"]
+    one_step = {**vars(config), "updates_per_batch": 1}
+    steps = fast_dqn_steps(  # (a SoftUpdate copies the online parameters over)
+        DQNConfig(**one_step),
+        algorithm.policy[0],
+        loss_module,
+        *_updater_and_optimizer(loss_module, config),
+    )
+    gen = torch.Generator().manual_seed(1)
+    # Target parameters apart from the online ones, so that using one for the
+    # other shows.
+    target = loss_module.target_value_network_params
+    for value in target.values(True, True):
+        value.data.add_(0.3 * torch.randn(value.shape, generator=gen))
+    batch = random_dqn_batch(config.batch_size, gen)
+    with torch.no_grad():
+        torchrl_loss = loss_module(batch.clone())["loss"]
+
+    # The plain formula in float64, on copies of both networks.
+    q_net = copy.deepcopy(algorithm.policy[0][0].module).double()
+    target_net = copy.deepcopy(q_net)
+    prefix = ("module", "0", "module")
+    for name, param in target_net.named_parameters():
+        param.data.copy_(target[(*prefix, *name.split("."))].double())
+    obs = batch["observation_norm"].double()
+    next_obs = batch["next", "observation_norm"].double()
+    chosen = (q_net(obs) * batch["action"]).sum(-1)
+    not_terminated = (~batch["next", "terminated"]).double().squeeze(-1)
+    td_target = batch["next", "reward"].double().squeeze(-1) + (
+        config.gamma * not_terminated * target_net(next_obs).max(-1).values
+    )
+    error = chosen - td_target
+    if loss_function == "l2":
+        expected = error.pow(2).mean()
+    else:
+        expected = torch.where(
+            error.abs() < 1, 0.5 * error.pow(2), error.abs() - 0.5
+        ).mean()
+
+    class OneBatch:
+        def sample(self, size):
+            assert size == config.batch_size
+            return batch
+
+    fast_loss = steps(OneBatch())[0]
+    torch.testing.assert_close(fast_loss.double(), expected, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(fast_loss, torchrl_loss, rtol=1e-6, atol=1e-8)
+
+
+def _updater_and_optimizer(loss_module, config):
+    from torchrl.objectives import SoftUpdate
+
+    updater = SoftUpdate(loss_module, tau=config.target_tau)
+    return updater, torch.optim.Adam(loss_module.parameters(), lr=config.lr)
+
+
+def test_fast_dqn_updates_follow_the_reference_path(mountaincar_env):
+    # Same initial networks, same batches, same sampling generator: the two
+    # paths draw the same minibatches and take the same steps, up to float
+    # rounding (the fused Adam, the foreach clip and target update).
+    runs = {}
+    for path in ("reference", "fast"):
+        config, algorithm = built_dqn(
+            mountaincar_env, update_path=path, init_random_frames=0
+        )
+        gen = torch.Generator().manual_seed(3)
+        torch.manual_seed(4)
+        losses = [
+            algorithm.update(random_dqn_batch(100, gen), frames=100 * (i + 1))
+            for i in range(4)
+        ]
+        loss_module = algorithm.state["loss"]
+        runs[path] = (
+            [m["train/loss"] for m in losses],
+            loss_module.value_network_params.clone(),
+            loss_module.target_value_network_params.clone(),
+            torch.get_rng_state(),
+        )
+    ref, fast = runs["reference"], runs["fast"]
+    assert len(ref[0]) == 4 and min(ref[0]) > 0
+    torch.testing.assert_close(fast[0], ref[0], rtol=1e-4, atol=1e-7)
+    for got, want in ((fast[1], ref[1]), (fast[2], ref[2])):
+        for key, value in want.items(True, True):
+            torch.testing.assert_close(got[key], value, rtol=1e-4, atol=1e-6)
+    # the networks moved (the comparison above is not between initial weights)
+    initial = built_dqn(mountaincar_env)[1].state["loss"].value_network_params
+    moved = max(
+        (fast[1][k] - initial[k]).abs().max().item() for k in initial.keys(True, True)
+    )
+    assert moved > 1e-3
+    assert torch.equal(fast[3], ref[3])  # the generator drew the same numbers
+
+
+def test_update_path_is_checked():
+    with pytest.raises(ConfigError, match="update_path"):
+        DQNConfig(update_path="quick").check()
+
+
+def ppo_batch_and_algorithms(**options):
+    """One collected Hopper batch and PPO built twice from the same seed."""
+    from torchrl.collectors import Collector
+
+    from torchrl_maxconddiv.trainers import PPOConfig
+    from torchrl_maxconddiv.trainers.ppo import build_ppo
+
+    algorithms = {}
+    for path in ("reference", "fast"):
+        torch.manual_seed(0)
+        config = PPOConfig(
+            env="hopper",
+            frames=60,
+            num_envs=2,
+            traj_length=30,
+            minibatch_size=16,
+            num_epochs=2,
+            hidden=16,
+            update_path=path,
+            **options,
+        )
+        env = make_train_env(config)
+        algorithms[path] = build_ppo(config, env)
+    collector = Collector(
+        env,
+        algorithms["fast"].policy,
+        frames_per_batch=60,
+        total_frames=60,
+        auto_register_policy_transforms=False,
+    )
+    batch = next(iter(collector))
+    collector.shutdown()
+    return batch, algorithms
+
+
+def test_fast_ppo_updates_follow_the_reference_path():
+    batch, algorithms = ppo_batch_and_algorithms()
+    results = {}
+    for path, algorithm in algorithms.items():
+        torch.manual_seed(5)  # minibatch order and the entropy's samples
+        logged = algorithm.update(batch.clone(), frames=60)
+        params = torch.cat(
+            [p.detach().flatten() for p in algorithm.policy.parameters()]
+        )
+        value = algorithm.state["value"]
+        params = torch.cat(
+            [params, *[p.detach().flatten() for p in value.parameters()]]
+        )
+        results[path] = (logged, params)
+    (ref_logged, ref_params), (fast_logged, fast_params) = (
+        results["reference"],
+        results["fast"],
+    )
+    assert set(ref_logged) == set(fast_logged)
+    for key in ref_logged:
+        torch.testing.assert_close(
+            fast_logged[key], ref_logged[key], rtol=1e-4, atol=1e-6
+        )
+    torch.testing.assert_close(fast_params, ref_params, rtol=1e-4, atol=1e-6)
+    torch.manual_seed(0)
+    initial = ppo_batch_and_algorithms()[1]["fast"].policy.parameters()
+    initial = torch.cat([p.detach().flatten() for p in initial])
+    assert (fast_params[: initial.numel()] - initial).abs().max() > 1e-4  # it learned
