@@ -1,26 +1,33 @@
-"""Frames per second of the DQN and PPO training loops, fast update path
-against the reference one, and where a frame's time goes.
+"""Frames per second of the DQN and PPO training loops against the code before
+the throughput work, and where a frame's time goes.
 
-    python -m benchmarks.training [--out results/benchmarks] [--repeats 2]
+    python -m benchmarks.training [--out results/benchmarks] [--repeats 3]
 
 Each case trains with ``torchrl_maxconddiv.trainers.train`` (the whole loop:
 collector, reward, update, logs, one checkpoint; no checkpoint evaluation)
 and reads ``frames_per_second`` from its metrics. Three variants run in
-alternation, each run in a fresh process, ``--repeats`` times each: ``before`` (the
-code before this change: ``update_path="reference"``, TorchRL's pieces called
-as they were, and the CPU kernel's parallel entry at one thread, which starts
-numba's threads: ``_cpu_kernel.SERIAL_TWINS = False``), ``reference_update``
-(the same update path with the kernel's serial twins) and ``fast`` (the
-default now); the table gives each variant's best run and fast / before.
+alternation, each run in a fresh process, ``--repeats`` times each:
 
-The breakdown runs the fast path once more under ``cProfile`` and reports the
-cumulative time of the functions that make up a frame (profiling inflates
+- ``before``: the package as it was at ``--before`` (default
+  :data:`BEFORE`, the last commit before this work), extracted from git into a
+  temporary folder and imported from there;
+- ``reference_update``: the package now with ``update_path="reference"``
+  (TorchRL's pieces called per step as before), to tell the update's share
+  from the rest (the env layout, the kernel's threads);
+- ``fast``: the package now, defaults;
+- ``fast_compiled`` (PPO only, one run): ``compile=True``, whose compilation
+  counts in the run's time, as it does for a user.
+
+The table gives each variant's best run (the first run of ``before`` also
+compiles its numba kernels) and fast / before.
+
+The breakdown runs the fast variant once more under ``cProfile`` and reports
+the cumulative time of the functions that make up a frame (profiling inflates
 Python-heavy parts, so shares are indicative): the collector's rollout, and
-inside it the batched env's step (sub-envs and their transforms) and the
-intrinsic reward's own ``_step``; the update, and inside it replay-buffer
-sampling, backward passes, optimiser steps, gradient clipping and target
-updates (the rest of the update is the loss forward and Python); the logging
-of each batch.
+inside it the batched env's step (its sub-envs) and the intrinsic reward's own
+``_step``; the update, and inside it replay-buffer sampling, advantages,
+backward passes, optimiser steps, gradient clipping; the logging of each
+batch.
 
 Writes ``<out>/training.json`` and ``<out>/training.md``.
 """
@@ -31,6 +38,7 @@ import argparse
 import cProfile
 import json
 import logging
+import os
 import pstats
 import subprocess
 import sys
@@ -40,33 +48,25 @@ from pathlib import Path
 import torch
 
 from benchmarks.run import machine, write_json
-from torchrl_maxconddiv import _cpu_kernel as kernel
-from torchrl_maxconddiv.trainers import DQNConfig, PPOConfig, train
+
+#: The last commit before the throughput work (issue 17).
+BEFORE = "c5f4e00"
+REPO = Path(__file__).resolve().parents[1]
 
 QUIET = dict(eval_steps=50, checkpoint_eval_steps=0, progress_every=0)
-
 CASES = {
-    "dqn_mountaincar": lambda path: DQNConfig(
-        env="mountaincar",
-        frames=3000,
-        init_random_frames=500,
-        checkpoint_every=10**9,
-        update_path=path,
-        **QUIET,
+    "dqn_mountaincar": (
+        "DQNConfig",
+        dict(env="mountaincar", frames=4000, init_random_frames=500),
     ),
-    "ppo_halfcheetah": lambda path: PPOConfig(
-        env="halfcheetah",
-        frames=8000,
-        checkpoint_every=10**9,
-        update_path=path,
-        **QUIET,
-    ),
+    "ppo_halfcheetah": ("PPOConfig", dict(env="halfcheetah", frames=8000)),
 }
+VARIANTS = ("before", "reference_update", "fast")
 
 #: (label, file suffix, function name) whose cumulative time is reported.
 PARTS = (
     ("collection", "collectors/_single.py", "rollout"),
-    ("  env step (sub-envs, their transforms)", "envs/batched_envs.py", "_step"),
+    ("  batched env step (the sub-envs)", "envs/batched_envs.py", "_step"),
     ("  intrinsic reward (its _step)", "torchrl_maxconddiv/intrinsic.py", "_step"),
     ("update", "torchrl_maxconddiv/trainers/dqn.py", "update"),
     ("update", "torchrl_maxconddiv/trainers/ppo.py", "update"),
@@ -75,54 +75,74 @@ PARTS = (
     ("  backward", "torch/_tensor.py", "backward"),
     ("  optimiser step", "torch/optim/adam.py", "step"),
     ("  gradient clipping", "torch/nn/utils/clip_grad.py", "clip_grad_norm_"),
-    ("  target update", "torchrl/objectives/utils.py", "step"),
-    ("  target update", "tensordict/base.py", "lerp_"),
     ("logging", "torchrl_maxconddiv/trainers/logs.py", "log_batch"),
 )
 
 
-#: The variants timed: (update path, the kernel's serial twins on).
-VARIANTS = {
-    "before": ("reference", False),  # the code before this change
-    "reference_update": ("reference", True),  # only the kernel's twins
-    "fast": ("fast", True),  # the default now
-    "profile": ("fast", True),  # the default, under cProfile
-}
+def make_config(name: str, variant: str):
+    import torchrl_maxconddiv.trainers as trainers
+
+    cls, options = CASES[name]
+    options = {**options, **QUIET, "checkpoint_every": 10**9}
+    if variant == "reference_update":
+        options["update_path"] = "reference"
+    if variant == "fast_compiled":
+        options["compile"] = True
+    return getattr(trainers, cls)(**options)
 
 
-def run_case(name: str, variant: str, folder: Path) -> dict:
-    """One training run in a fresh process (numba's threads, once started by
-    the ``before`` variant, would stay in this one and slow the others)."""
+def _one(name: str, variant: str, folder: str) -> None:
+    """One run, in this process (called by :func:`run_case`); prints JSON."""
+    import torchrl_maxconddiv
+    from torchrl_maxconddiv.trainers import train
+
+    config = make_config(name, "fast" if variant == "profile" else variant)
+    if variant == "profile":
+        print(json.dumps(breakdown(config, Path(folder))))
+        return
+    metrics = train(config, folder)
+    package = str(Path(torchrl_maxconddiv.__file__).parent)
+    result = {"frames": metrics["frames"], "fps": metrics["frames_per_second"]}
+    print(json.dumps({**result, "package": package}))
+
+
+def run_case(name: str, variant: str, folder: Path, before_tree: Path | None):
+    """One run in a fresh process; ``before`` imports the package from
+    ``before_tree`` (its working folder), the benchmarks from this repo."""
+    env = dict(os.environ)
+    cwd = REPO
+    if variant == "before":
+        cwd = before_tree
+        env["PYTHONPATH"] = os.pathsep.join(
+            filter(None, [str(REPO), env.get("PYTHONPATH")])
+        )
+    command = [sys.executable, "-m", "benchmarks.training", "--one", name, variant]
     out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "benchmarks.training",
-            "--one",
-            name,
-            variant,
-            str(folder),
-        ],
+        [*command, str(folder)],
         capture_output=True,
         text=True,
         check=True,
+        cwd=cwd,
+        env=env,
     )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _one(name: str, variant: str, folder: str) -> None:
-    path, twins = VARIANTS[variant]
-    kernel.SERIAL_TWINS = twins
-    if variant == "profile":
-        print(json.dumps(breakdown(CASES[name](path), Path(folder))))
-        return
-    metrics = train(CASES[name](path), folder)
-    print(
-        json.dumps({"frames": metrics["frames"], "fps": metrics["frames_per_second"]})
-    )
+def extract_before(revision: str, into: Path) -> Path:
+    """The package at ``revision``, written under ``into`` (from ``git archive``)."""
+    into.mkdir(parents=True)
+    archive = subprocess.run(
+        ["git", "-C", str(REPO), "archive", revision, "torchrl_maxconddiv"],
+        capture_output=True,
+        check=True,
+    ).stdout
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
+    return into
 
 
 def breakdown(config, folder: Path) -> list[dict]:
+    from torchrl_maxconddiv.trainers import train
+
     profile = cProfile.Profile()
     profile.enable()
     metrics = train(config, folder)
@@ -156,16 +176,15 @@ def breakdown(config, folder: Path) -> list[dict]:
 
 def markdown(result: dict) -> str:
     lines = [
-        "# Training loops: frames/s, fast vs reference update path",
+        "# Training loops: frames/s now against the code before",
         "",
         f"Machine: {result['machine']['cpu']}, {result['machine']['cores']} cores; "
         f"torch {result['machine']['torch']}.",
-        "Command: `python -m benchmarks.training`.",
+        f"Command: `python -m benchmarks.training` (before: `{result['before']}`).",
         "",
-        "frames/s, best of the runs; `before`: the reference update path with the",
-        "kernel's parallel entry at one thread (the code before this change);",
-        "`reference_update`: the reference update path with the kernel's serial",
-        "twins; `fast`: the default now.",
+        "Frames/s, best of the runs (each in a fresh process, in alternation).",
+        "`before`: the package at the commit above; `reference_update`: the",
+        'package now with `update_path="reference"`; `fast`: the package now.',
         "",
         "| loop | frames per run | before | reference_update | fast | fast / before |",
         "| --- | ---: | ---: | ---: | ---: | ---: |",
@@ -178,9 +197,16 @@ def markdown(result: dict) -> str:
             f"{case['speedup']:.2f}x |"
         )
     for name, case in result["cases"].items():
+        if "fast_compiled" in case["best_fps"]:
+            lines += [
+                "",
+                f"{name} with `compile=True` (one run, compilation included): "
+                f"{case['best_fps']['fast_compiled']:.0f} frames/s.",
+            ]
+    for name, case in result["cases"].items():
         lines += [
             "",
-            f"## Where a frame goes: {name}, fast path (cProfile)",
+            f"## Where a frame goes: {name}, fast (cProfile)",
             "",
             "| part | us per frame | share of the loop |",
             "| --- | ---: | ---: |",
@@ -196,36 +222,55 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv=None) -> dict:
+def main(argv=None) -> dict | None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="results/benchmarks")
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--before", default=BEFORE)
     parser.add_argument("--cases", nargs="*", default=list(CASES))
     parser.add_argument("--one", nargs=3, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.one:
         logging.getLogger("torchrl").setLevel(logging.WARNING)
-        return _one(*args.one)
+        _one(*args.one)
+        return None
     cases = {}
     with tempfile.TemporaryDirectory() as tmp:
+        before_tree = extract_before(args.before, Path(tmp) / "before")
         for name in args.cases:
-            runs = {variant: [] for variant in VARIANTS if variant != "profile"}
+            runs = {variant: [] for variant in VARIANTS}
+            packages = {}
             for r in range(args.repeats):
-                for variant in runs:
+                for variant in VARIANTS:
                     folder = Path(tmp) / f"{name}_{variant}_{r}"
-                    got = run_case(name, variant, folder)
+                    got = run_case(name, variant, folder, before_tree)
                     runs[variant].append(got["fps"])
+                    packages[variant] = got["package"]
                     print(f"{name} {variant}: {got['fps']:.0f} frames/s", flush=True)
+            if packages["before"] == packages["fast"]:
+                raise RuntimeError("the before runs imported the current package.")
+            if CASES[name][0] == "PPOConfig":  # once: compile=True at this budget
+                folder = Path(tmp) / f"{name}_compiled"
+                runs["fast_compiled"] = [
+                    run_case(name, "fast_compiled", folder, None)["fps"]
+                ]
+                print(f"{name} fast_compiled: {runs['fast_compiled'][0]:.0f}")
             best = {variant: max(fps) for variant, fps in runs.items()}
+            profile = run_case(name, "profile", Path(tmp) / f"{name}_prof", None)
             cases[name] = {
                 "frames": got["frames"],
                 "runs_fps": runs,
                 "best_fps": best,
                 "speedup": best["fast"] / best["before"],
-                "breakdown": run_case(name, "profile", Path(tmp) / f"{name}_prof"),
+                "breakdown": profile,
             }
             print(f"{name}: x{cases[name]['speedup']:.2f}", flush=True)
-    result = {"machine": machine(), "threads": torch.get_num_threads(), "cases": cases}
+    result = {
+        "machine": machine(),
+        "threads": torch.get_num_threads(),
+        "before": args.before,
+        "cases": cases,
+    }
     print(write_json(args.out, "training.json", result))
     (Path(args.out) / "training.md").write_text(markdown(result))
     return result

@@ -400,7 +400,8 @@ def short_episode_run(request, tmp_path_factory) -> dict:
 
     short = SHORT_EPISODES[config.env]
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(train_env, "make_env", functools.partial(make_env, **short))
+        short_args = functools.partial(train_env.gym_env_args, **short)
+        patch.setattr(train_env, "gym_env_args", short_args)  # the sub-envs' args
         patch.setattr(TrainStats, "log_batch", spy)
         train(config, path)
     sigma, tau = config.ccsd()
@@ -791,7 +792,8 @@ class TestEnv:
 
     @pytest.mark.parametrize("name", ["maze", "mountaincar", "hopper", "ant"])
     def test_exact_state_round_trip(self, name):
-        env = ResumableEnv(name, seed=1, maxconddiv=False)
+        env = ResumableEnv(name)
+        env.set_seed(1)
         generator = torch.Generator().manual_seed(0)
         spec = env.action_spec
 

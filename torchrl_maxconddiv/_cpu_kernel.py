@@ -873,12 +873,6 @@ def trajectory_step_serial(
 WORK_PER_THREAD = 200_000
 
 
-#: One-thread steps take the serial twins. ``False`` calls the parallel entries
-#: with one chunk instead, as before the twins existed (which starts numba's
-#: threads): ``benchmarks/training.py`` sets it to time the former path.
-SERIAL_TWINS = True
-
-
 def max_threads() -> int:
     """Threads numba may use (``NUMBA_NUM_THREADS``, the cores by default)."""
     return numba.config.NUMBA_NUM_THREADS
@@ -1106,8 +1100,7 @@ class KernelStepper:
         steps = inputs[0].shape[0] if kernel == "trajectory" else 1
         threads = self._threads(steps)
         name = {"step": "step_and_end", "trajectory": "trajectory_step"}[kernel]
-        serial = threads == 1 and SERIAL_TWINS
-        entry = globals()[name + "_serial" if serial else name]
+        entry = globals()[name if threads > 1 else name + "_serial"]
         return entry(
             self._arrays,
             *inputs,

@@ -15,6 +15,8 @@ from torchrl_maxconddiv.envs.factory import (
     PAPER_CCSD,
     EnvFacts,
     env_facts,
+    float_transforms,
+    gym_env_args,
     make_env,
     paper_ccsd,
 )
@@ -36,6 +38,8 @@ __all__ = [
     "START",
     "MazeEnv",
     "env_facts",
+    "float_transforms",
+    "gym_env_args",
     "make_env",
     "paper_ccsd",
     "register_envs",

@@ -26,6 +26,8 @@ __all__ = [
     "PAPER_CCSD",
     "EnvFacts",
     "env_facts",
+    "float_transforms",
+    "gym_env_args",
     "make_env",
     "paper_ccsd",
 ]
@@ -115,6 +117,39 @@ def paper_ccsd(name: str) -> tuple[float, int]:
     return facts.sigma, facts.window // 2
 
 
+def gym_env_args(
+    name: str, *, terminate_when_unhealthy: bool = False, **kwargs: Any
+) -> tuple[str, dict[str, Any]]:
+    """The gymnasium id and the ``GymEnv`` keyword arguments of ``name``'s env.
+
+    What :func:`make_env` builds its ``GymEnv`` with (``kwargs`` pass
+    through); ``terminate_when_unhealthy`` as there.
+
+    Examples:
+        >>> gym_env_args("hopper")
+        ('MaxCondDiv/Hopper-v0', {'terminate_when_unhealthy': False})
+    """
+    info = env_facts(name)
+    gym_kwargs = dict(kwargs)
+    if info.has_health:
+        gym_kwargs["terminate_when_unhealthy"] = bool(terminate_when_unhealthy)
+    elif terminate_when_unhealthy:
+        raise ValueError(
+            f"terminate_when_unhealthy=True: {name!r} has no health condition "
+            "(only 'hopper' and 'ant' have one)."
+        )
+    return info.env_id, gym_kwargs
+
+
+def float_transforms(env) -> list[Transform]:
+    """``[DoubleToFloat(["observation"])]`` if ``env`` gives float64 observations
+    (gymnasium's MuJoCo envs), else ``[]``: the first of :func:`make_env`'s
+    transforms."""
+    if env.observation_spec["observation"].dtype == torch.float64:
+        return [DoubleToFloat(in_keys=["observation"])]
+    return []
+
+
 def make_env(
     name: str,
     *,
@@ -182,18 +217,11 @@ def make_env(
     info = env_facts(name)
     if not maxconddiv and (tau is not None or sigma is not None):
         raise ValueError("tau and sigma are MaxCondDiv options: maxconddiv is False.")
-    gym_kwargs = dict(kwargs)
-    if info.has_health:
-        gym_kwargs["terminate_when_unhealthy"] = bool(terminate_when_unhealthy)
-    elif terminate_when_unhealthy:
-        raise ValueError(
-            f"terminate_when_unhealthy=True: {name!r} has no health condition "
-            "(only 'hopper' and 'ant' have one)."
-        )
-    base = GymEnv(info.env_id, device=device, **gym_kwargs)
-    transforms: list[Transform] = []
-    if base.observation_spec["observation"].dtype == torch.float64:
-        transforms.append(DoubleToFloat(in_keys=["observation"]))
+    env_id, gym_kwargs = gym_env_args(
+        name, terminate_when_unhealthy=terminate_when_unhealthy, **kwargs
+    )
+    base = GymEnv(env_id, device=device, **gym_kwargs)
+    transforms: list[Transform] = float_transforms(base)
     if rounding:
         action_keys = [] if info.discrete else ["action"]
         transforms.append(RoundTransform(2, action_keys=action_keys))

@@ -4,21 +4,21 @@ evaluation env.
 The training env (:func:`make_train_env`) is one batched env::
 
     TransformedEnv(
-        SerialEnv | ParallelEnv(num_envs, ResumableEnv(make_env(name, rounding=False,
-                                                                maxconddiv=False))),
-        Compose(RoundTransform(2), <the intrinsic reward, replace_reward=True>,
+        SerialEnv | ParallelEnv(num_envs, ResumableEnv(name)),  # make_env's GymEnv
+        Compose([DoubleToFloat], RoundTransform(2),
+                <the intrinsic reward, replace_reward=True>,
                 RewardSum, StepCounter, ObservationNorm),
     )
 
-which computes what ``make_env(name)`` computes for each sub-env (rounding, then
-the reward on the rounded values), with one batched reward update for all
-sub-envs instead of one per sub-env. The reward is ``config.method``'s
+which computes what ``make_env(name)`` computes for each sub-env (the float
+conversion of MuJoCo observations, rounding, then the reward on the rounded
+values), with the transforms applied once to the batch instead of once per
+sub-env. The reward is ``config.method``'s
 (:func:`~torchrl_maxconddiv.trainers.rewards.make_reward`).
 """
 
 from __future__ import annotations
 
-import copy
 import functools
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -29,6 +29,7 @@ from torchrl.data import Bounded, OneHot
 from torchrl.envs import (
     Compose,
     EnvBase,
+    GymEnv,
     ObservationNorm,
     ParallelEnv,
     RewardSum,
@@ -40,7 +41,7 @@ from torchrl.envs import (
 from torchrl.envs.utils import RandomPolicy
 
 from torchrl_maxconddiv._compat import gym_env_of, gym_env_state, load_gym_env_state
-from torchrl_maxconddiv.envs import env_facts, make_env
+from torchrl_maxconddiv.envs import env_facts, float_transforms, gym_env_args, make_env
 from torchrl_maxconddiv.trainers.config import RunConfig
 from torchrl_maxconddiv.trainers.rewards import make_reward
 from torchrl_maxconddiv.transforms import RoundTransform
@@ -55,22 +56,30 @@ __all__ = [
 ]
 
 
-class ResumableEnv(TransformedEnv):
-    """``make_env(name, **kwargs)`` whose whole state can be read and written.
+class ResumableEnv(GymEnv):
+    """The ``GymEnv`` of ``make_env(name)``, whose whole state can be read and
+    written.
 
-    A sub-env of the run's batched env. Its two methods reach the gymnasium env
-    inside, also from a :class:`~torchrl.envs.ParallelEnv` worker (TorchRL
-    dispatches unknown methods of a batched env to its sub-envs):
-    ``env.get_exact_state()`` returns one state per sub-env, and
-    ``env.set_exact_state(states)`` gives sub-env ``index`` its own.
+    A sub-env of the run's batched env: :func:`make_env`'s env without its
+    transforms (:func:`make_train_env` applies them to the batch, once per
+    step instead of once per sub-env: a sub-env with its own
+    ``TransformedEnv`` costs a step's worth of TorchRL plumbing more). Its two
+    methods reach the gymnasium env inside, also from a
+    :class:`~torchrl.envs.ParallelEnv` worker (TorchRL dispatches unknown
+    methods of a batched env to its sub-envs): ``env.get_exact_state()``
+    returns one state per sub-env, and ``env.set_exact_state(states)`` gives
+    sub-env ``index`` its own.
 
     Args:
-        name: an env name of :func:`~torchrl_maxconddiv.envs.make_env`.
-        index: this sub-env's position in the batch.
-        **kwargs: passed to ``make_env``.
+        name (str): an env name of :func:`~torchrl_maxconddiv.envs.make_env`.
+        index (int, optional): this sub-env's position in the batch. Defaults
+            to 0.
+        **kwargs: passed to :func:`~torchrl_maxconddiv.envs.gym_env_args`
+            (``terminate_when_unhealthy``) and ``GymEnv``.
 
     Examples:
-        >>> env = ResumableEnv("mountaincar", seed=0, maxconddiv=False)
+        >>> env = ResumableEnv("mountaincar")
+        >>> _ = env.set_seed(0)
         >>> td = env.reset()
         >>> td["action"] = torch.tensor([0, 0, 1])  # push right
         >>> state = env.get_exact_state()
@@ -82,31 +91,31 @@ class ResumableEnv(TransformedEnv):
     """
 
     def __init__(self, name: str, index: int = 0, **kwargs: Any) -> None:
-        super().__init__(make_env(name, **kwargs))
+        env_id, gym_kwargs = gym_env_args(name, **kwargs)
+        super().__init__(env_id, **gym_kwargs)
         self.index = index
 
     @property
     def gym_env(self) -> gym.Env:
-        """The gymnasium env inside (``make_env``'s ``GymEnv``)."""
-        return gym_env_of(self.base_env.base_env)
+        """The gymnasium env inside."""
+        return gym_env_of(self)
 
     def get_exact_state(self) -> dict[str, Any]:
-        """This sub-env's state: gymnasium's and ``make_env``'s transforms'."""
-        return {
-            "index": self.index,
-            "gym": gym_env_state(self.gym_env),
-            "transforms": copy.deepcopy(self.base_env.transform.state_dict()),
-        }
+        """This sub-env's state: gymnasium's (the sub-env has no transforms)."""
+        return {"index": self.index, "gym": gym_env_state(self.gym_env)}
 
     def set_exact_state(self, states: Sequence[Mapping[str, Any]]) -> None:
-        """Takes ``states[self.index]`` (one entry per sub-env of the batch)."""
+        """Takes ``states[self.index]`` (one entry per sub-env of the batch).
+
+        A state saved when sub-envs carried ``make_env``'s transforms also
+        holds their (empty) state under ``"transforms"``: it is not needed.
+        """
         state = states[self.index]
         if state["index"] != self.index:
             raise RuntimeError(
                 f"sub-env {self.index} was given the state of sub-env {state['index']}."
             )
         load_gym_env_state(self.gym_env, state["gym"])
-        self.base_env.transform.load_state_dict(state["transforms"])
 
 
 def _obs_bounds(env: EnvBase) -> tuple[torch.Tensor, torch.Tensor] | None:
@@ -134,12 +143,11 @@ def _observation_norm(probe: EnvBase) -> ObservationNorm | None:
     )
 
 
-_SUB_ENV = {"seed": None, "rounding": False, "maxconddiv": False}
-
-
-def make_probe_env(config: RunConfig) -> ResumableEnv:
-    """One unseeded sub-env of the run's env, to read its specs."""
-    return ResumableEnv(config.env, **_SUB_ENV)
+def make_probe_env(config: RunConfig) -> TransformedEnv:
+    """One unseeded sub-env of the run's env with ``make_env``'s float
+    conversion, to read the specs the run's transforms see."""
+    env = ResumableEnv(config.env)
+    return TransformedEnv(env, Compose(*float_transforms(env)))
 
 
 def make_train_env(
@@ -159,7 +167,7 @@ def make_train_env(
     when it is attached; ``RNDTransform`` only updates its statistics in
     training mode).
     """
-    factory = functools.partial(ResumableEnv, config.env, **_SUB_ENV)
+    factory = functools.partial(ResumableEnv, config.env)
     per_env = [{"index": i} for i in range(config.num_envs)]
     if config.env_backend == "parallel":
         batched = ParallelEnv(config.num_envs, factory, create_env_kwargs=per_env)
@@ -168,7 +176,7 @@ def make_train_env(
     probe = make_probe_env(config)
     if reward is None:
         reward = make_reward(config, probe).transform
-    transforms = []
+    transforms = [*float_transforms(probe.base_env)]
     if config.rounding:
         discrete = env_facts(config.env).discrete
         transforms.append(RoundTransform(2, action_keys=[] if discrete else None))
