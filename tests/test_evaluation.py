@@ -304,3 +304,14 @@ class TestKDE:
     def test_bad_input_raises(self, points, bandwidth):
         with pytest.raises(ValueError):
             kde_grid(points, (0, 0), (1, 1), (4, 4), bandwidth)
+
+
+def test_every_env_name_has_its_grid_and_task_in_the_registry():
+    from torchrl_maxconddiv.envs import ENV_FACTS
+
+    tasks = {"flag_rate", "maze", "open_grid", "x_displacement", "xy_distance"}
+    for name, facts in ENV_FACTS.items():
+        assert isinstance(facts.grid, Grid), name
+        assert facts.task in tasks, name
+        assert EVAL_GRIDS[name] is facts.grid
+    assert set(EVAL_GRIDS) == set(ENV_FACTS)

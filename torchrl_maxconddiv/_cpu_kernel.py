@@ -42,8 +42,7 @@ _LINEAR_TINY = math.exp(LINEAR_MIN)
 # Kernel values for plain sums are 0 below exp(PLAIN_EXP_MIN): against a sum
 # >= exp(LINEAR_MIN), 2 tau such terms weigh < 2 tau e^-60 (far below one
 # rounding), and their error-bound terms eps_t * e would be subnormal numbers,
-# slow on x86 (5 % of a step on HalfCheetah data, measured). Sums on a log
-# scale use the logs, not these values.
+# slow on x86. Sums on a log scale use the logs, not these values.
 PLAIN_EXP_MIN = LINEAR_MIN - 60.0
 _EPS = float(np.finfo(np.float64).eps)
 _TINY = float(np.finfo(np.float64).tiny)
@@ -175,11 +174,11 @@ def _sqdist(window, queries, nq, lo, hi, x_dim, out):
     ``window`` is ``[d, W]``, ``queries`` ``[>= nq, d]``; ``out[2 r]`` and
     ``out[2 r + 1]`` get query ``r``'s x and y parts. One sweep over the slots
     per four coordinates, for all the queries (their partial sums stay in
-    registers: 1.4-1.9x faster than a sweep per coordinate, measured at
-    d = 40; a row refreshed alone gets the one-query sweep).
+    registers; ``benchmarks/kernel_phases.py`` times it against a sweep per
+    coordinate; a row refreshed alone gets the one-query sweep).
     """
     # Unsigned indices: numba then drops its negative-index wraparound, which
-    # would keep LLVM from vectorising these loops (4x slower, measured).
+    # would keep LLVM from vectorising these loops.
     ulo, uhi = uintp(lo), uintp(hi)
     for r in range(2 * nq):
         for j in range(ulo, uhi):
@@ -878,7 +877,7 @@ def max_threads() -> int:
     return numba.config.NUMBA_NUM_THREADS
 
 
-_threads = [0]  # the last count set here (numba.get_num_threads costs ~0.1 ms)
+_threads = [0]  # the last count set here (numba.get_num_threads is slow per step)
 
 
 def set_threads(n: int) -> None:

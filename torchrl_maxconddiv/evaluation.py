@@ -30,13 +30,14 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
-from torchrl_maxconddiv.envs.maze import GOAL, MAZE_SIZE, MAZE_WALLS
+from torchrl_maxconddiv.envs import ENV_FACTS, env_facts
+from torchrl_maxconddiv.envs.maze import GOAL, MAZE_WALLS
+from torchrl_maxconddiv.grid import Grid
 
 __all__ = [
     "EVAL_GRIDS",
@@ -58,69 +59,10 @@ __all__ = [
 ]
 
 
-@dataclass(frozen=True)
-class Grid:
-    """A regular grid over some dimensions of the state.
-
-    Args:
-        dims: indices of the state dimensions that are discretised.
-        lows: lower bound of each dimension's range.
-        highs: upper bound of each dimension's range.
-        bins: number of cells along each dimension (values outside
-            ``[low, high]`` fall in the first or last cell).
-    """
-
-    dims: tuple[int, ...]
-    lows: tuple[float, ...]
-    highs: tuple[float, ...]
-    bins: tuple[int, ...]
-
-    def __post_init__(self) -> None:
-        for field in ("dims", "lows", "highs", "bins"):
-            object.__setattr__(self, field, tuple(getattr(self, field)))
-        n = len(self.dims)
-        if n == 0 or not len(self.lows) == len(self.highs) == len(self.bins) == n:
-            raise ValueError(
-                "dims, lows, highs and bins must be non-empty and of one length, got "
-                f"{len(self.dims)}, {len(self.lows)}, {len(self.highs)}, "
-                f"{len(self.bins)}."
-            )
-        if len(set(self.dims)) != n or min(self.dims) < 0:
-            raise ValueError(f"dims must be distinct and >= 0, got {self.dims}.")
-        for lo, hi, b in zip(self.lows, self.highs, self.bins, strict=True):
-            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-                raise ValueError(f"need finite lows < highs, got {lo} and {hi}.")
-            if int(b) != b or b < 1:
-                raise ValueError(f"bins must be integers >= 1, got {self.bins}.")
-
-    @property
-    def n_cells(self) -> int:
-        """The number of cells, ``prod(bins)``."""
-        return math.prod(self.bins)
-
-    def edges(self) -> list[np.ndarray]:
-        """The inner edges of each dimension (``bins - 1`` of them)."""
-        return [
-            np.linspace(lo, hi, b + 1)[1:-1]
-            for lo, hi, b in zip(self.lows, self.highs, self.bins, strict=True)
-        ]
-
-
-#: Default grids. MuJoCo indices are those of observations *with* positions
+#: The evaluation grid of every env name (``EnvFacts.grid`` of the registry).
+#: MuJoCo indices are those of observations *with* positions
 #: (``exclude_current_positions_from_observation=False``), as ``make_env`` builds.
-EVAL_GRIDS: dict[str, Grid] = {
-    # (x, v): gymnasium's observation bounds.
-    "mountaincar": Grid((0, 1), (-1.2, -0.07), (0.6, 0.07), (12, 11)),
-    # (row, col): one cell per integer position.
-    "maze": Grid((0, 1), (-0.5, -0.5), (19.5, 19.5), (MAZE_SIZE, MAZE_SIZE)),
-    "open_grid": Grid((0, 1), (-0.5, -0.5), (19.5, 19.5), (MAZE_SIZE, MAZE_SIZE)),
-    # obs[0] = root x (qpos[0]), obs[6] = root x velocity (qvel[0]).
-    "hopper": Grid((0, 6), (-15.0, -5.0), (15.0, 5.0), (20, 15)),
-    # obs[0] = root x (qpos[0]), obs[9] = root x velocity (qvel[0]).
-    "halfcheetah": Grid((0, 9), (-50.0, -5.0), (50.0, 5.0), (20, 15)),
-    # obs[0], obs[1] = torso x, y (qpos[0], qpos[1]).
-    "ant": Grid((0, 1), (-20.0, -20.0), (20.0, 20.0), (20, 20)),
-}
+EVAL_GRIDS: dict[str, Grid] = {name: facts.grid for name, facts in ENV_FACTS.items()}
 
 
 def _as_states(states: np.ndarray | Sequence[Sequence[float]]) -> np.ndarray:
@@ -308,20 +250,21 @@ def evaluate_episodes(name: str, episodes: Sequence[np.ndarray]) -> dict[str, An
         :func:`maze_coverage`'s keys (maze, open grid), ``forward`` and
         ``backward`` (Hopper, HalfCheetah), ``xy_distance`` (Ant).
     """
-    if name not in EVAL_GRIDS:
-        raise ValueError(f"Unknown env name {name!r}; valid names: {list(EVAL_GRIDS)}.")
+    if name not in ENV_FACTS:
+        raise ValueError(f"Unknown env name {name!r}; valid names: {list(ENV_FACTS)}.")
+    facts = env_facts(name)
     eps = _episodes(episodes, 2)
     states = np.concatenate(eps)
-    metrics: dict[str, Any] = exploration_metrics(states, EVAL_GRIDS[name])
-    if name == "mountaincar":
+    metrics: dict[str, Any] = exploration_metrics(states, facts.grid)
+    if facts.task == "flag_rate":
         metrics["flag_rate"] = mountaincar_flag_rate([e[:, 0] for e in eps])
-    elif name == "maze":
+    elif facts.task == "maze":
         metrics.update(maze_coverage(states[:, :2]))
-    elif name == "open_grid":
+    elif facts.task == "open_grid":
         metrics.update(maze_coverage(states[:, :2], np.zeros_like(MAZE_WALLS)))
-    elif name in ("hopper", "halfcheetah"):
+    elif facts.task == "x_displacement":
         metrics.update(x_displacement(eps, 0))
-    else:  # ant
+    else:  # "xy_distance"
         metrics["xy_distance"] = xy_distance(eps, (0, 1))
     return metrics
 

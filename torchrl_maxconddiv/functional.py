@@ -27,7 +27,7 @@ from torch import Tensor
 __all__ = ["ccsd", "joint_csd", "log_gaussian_kernel", "logsumexp"]
 
 # exp() of arguments below about -708 (float64) underflows, and on common CPUs an
-# underflowing exp is ~100x slower per element than a normal one (measured here).
+# underflowing exp is much slower per element than a normal one.
 # logsumexp clamps exp arguments at EXP_MIN relative to the largest term: each
 # clamped term then counts exp(-700) ~ 1e-304 of the largest instead of less, so
 # a sum of n terms moves by at most n * 1e-304 relative.

@@ -8,6 +8,7 @@ from typing import Any
 import torch
 from torchrl.envs import Compose, DoubleToFloat, GymEnv, Transform, TransformedEnv
 
+from torchrl_maxconddiv.envs.maze import MAZE_SIZE
 from torchrl_maxconddiv.envs.registration import (
     ANT_ID,
     HALFCHEETAH_ID,
@@ -16,6 +17,7 @@ from torchrl_maxconddiv.envs.registration import (
     MOUNTAINCAR_ID,
     OPEN_GRID_ID,
 )
+from torchrl_maxconddiv.grid import Grid
 from torchrl_maxconddiv.transforms import MaxCondDivTransform, RoundTransform
 
 __all__ = [
@@ -46,9 +48,11 @@ class EnvFacts:
         window (int): Table 2's window ``2 tau``.
         has_health (bool): accepts ``terminate_when_unhealthy``.
         grid_cells (bool): a grid world (one observation per cell).
-
-    The evaluation grid of each name is
-    :data:`torchrl_maxconddiv.evaluation.EVAL_GRIDS` (keyed by the same names).
+        grid (Grid): the evaluation grid (``docs/evaluation.md``): the state
+            dimensions counted and their cells.
+        task (str): the env's own signal in the evaluation metrics:
+            ``"flag_rate"``, ``"maze"``, ``"open_grid"`` (coverage of the
+            free cells), ``"x_displacement"`` or ``"xy_distance"``.
     """
 
     env_id: str
@@ -58,16 +62,69 @@ class EnvFacts:
     window: int
     has_health: bool = False
     grid_cells: bool = False
+    grid: Grid | None = None
+    task: str = ""
 
 
 #: The env names of :func:`make_env` and their facts.
+_CELLS = Grid((0, 1), (-0.5, -0.5), (19.5, 19.5), (MAZE_SIZE, MAZE_SIZE))
 ENV_FACTS: dict[str, EnvFacts] = {
-    "maze": EnvFacts(MAZE_ID, True, "dqn", 0.1, 50, grid_cells=True),
-    "open_grid": EnvFacts(OPEN_GRID_ID, True, "dqn", 0.1, 50, grid_cells=True),
-    "mountaincar": EnvFacts(MOUNTAINCAR_ID, True, "dqn", 0.1, 400),
-    "hopper": EnvFacts(HOPPER_ID, False, "ppo", 1.0, 400, has_health=True),
-    "halfcheetah": EnvFacts(HALFCHEETAH_ID, False, "ppo", 1.0, 100),
-    "ant": EnvFacts(ANT_ID, False, "ppo", 2.0, 50, has_health=True),
+    # grid: (row, col), one cell per integer position.
+    "maze": EnvFacts(
+        MAZE_ID, True, "dqn", 0.1, 50, grid_cells=True, grid=_CELLS, task="maze"
+    ),
+    "open_grid": EnvFacts(
+        OPEN_GRID_ID,
+        True,
+        "dqn",
+        0.1,
+        50,
+        grid_cells=True,
+        grid=_CELLS,
+        task="open_grid",
+    ),
+    # grid: (x, v), gymnasium's observation bounds.
+    "mountaincar": EnvFacts(
+        MOUNTAINCAR_ID,
+        True,
+        "dqn",
+        0.1,
+        400,
+        grid=Grid((0, 1), (-1.2, -0.07), (0.6, 0.07), (12, 11)),
+        task="flag_rate",
+    ),
+    # grid: obs[0] = root x (qpos[0]), obs[6] = root x velocity (qvel[0]).
+    "hopper": EnvFacts(
+        HOPPER_ID,
+        False,
+        "ppo",
+        1.0,
+        400,
+        has_health=True,
+        grid=Grid((0, 6), (-15.0, -5.0), (15.0, 5.0), (20, 15)),
+        task="x_displacement",
+    ),
+    # grid: obs[0] = root x (qpos[0]), obs[9] = root x velocity (qvel[0]).
+    "halfcheetah": EnvFacts(
+        HALFCHEETAH_ID,
+        False,
+        "ppo",
+        1.0,
+        100,
+        grid=Grid((0, 9), (-50.0, -5.0), (50.0, 5.0), (20, 15)),
+        task="x_displacement",
+    ),
+    # grid: obs[0], obs[1] = torso x, y (qpos[0], qpos[1]).
+    "ant": EnvFacts(
+        ANT_ID,
+        False,
+        "ppo",
+        2.0,
+        50,
+        has_health=True,
+        grid=Grid((0, 1), (-20.0, -20.0), (20.0, 20.0), (20, 20)),
+        task="xy_distance",
+    ),
 }
 
 #: The names :func:`make_env` accepts.

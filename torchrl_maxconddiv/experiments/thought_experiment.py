@@ -699,8 +699,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         type=int,
         default=1,
         help="torch intra-op threads during the run (default 1: the per-step "
-        "tensors are small, and on a busy 2-core machine 2 threads were 5x "
-        "slower); results do not depend on it",
+        "tensors are small, and more threads slow them down on a busy machine; "
+        "see docs/thought_experiment.md); results do not depend on it",
     )
     parser.add_argument(
         "--out", type=Path, required=True, metavar="DIR", help="output folder"
