@@ -1035,6 +1035,8 @@ def tiny_method(method: str, env: str = "mountaincar"):
 
 EXPECTED_TRANSFORM = {
     "maxjdiv": "MaxCondDivTransform",
+    "kl": "MaxCondDivTransform",
+    "cmmd": "MaxCondDivTransform",
     "re3": "RE3Transform",
     "rise": "RISETransform",
     "icm": "ICMTransform",
@@ -1045,6 +1047,7 @@ EXPECTED_TRANSFORM = {
 @pytest.fixture(
     scope="module",
     params=[("maxjdiv", "mountaincar"), ("re3", "maze"), ("rise", "mountaincar")]
+    + [("kl", "maze"), ("cmmd", "mountaincar")]
     + [("icm", "mountaincar"), ("rnd", "mountaincar"), ("icm", "hopper")],
     ids=lambda p: "-".join(p),
 )
@@ -1092,8 +1095,13 @@ class TestMethods:
         assert method_run["metrics"]["method"] == method_run["method"]
         reward = method_run["reward"]
         assert type(reward.transform).__name__ == EXPECTED_TRANSFORM[config.method]
-        if config.method == "maxjdiv":
-            assert reward.transform.divergence == "joint"
+        divergence = {"maxjdiv": "joint", "kl": "kl", "cmmd": "cmmd"}
+        if config.method in divergence:
+            assert reward.transform.divergence == divergence[config.method]
+            counted = method_run["metrics"]["reward_nonfinite_count"]
+            assert counted == reward.transform.nonfinite_count
+        else:
+            assert "reward_nonfinite_count" not in method_run["metrics"]
         steps, logged = read_scalars(RunFolder(path))["train/intrinsic_reward"]
         assert len(logged) == len(method_run["batches"]) == steps.size
         for batch, value in zip(method_run["batches"], logged, strict=True):
@@ -1139,6 +1147,9 @@ class TestMethods:
             (dict(method="random"), "method"),
             (dict(method="re3", knn_k=0), "knn_k"),
             (dict(method="rise", rise_alpha=1.0), "rise_alpha"),
+            (dict(method="kl", kl_k=0), "kl_k"),
+            (dict(method="kl", tau=4, kl_k=4), "kl_k"),  # k < tau
+            (dict(method="cmmd", cmmd_lambda=0.0), "cmmd_lambda"),
             (dict(method="icm", icm_beta=1.5), "icm_beta"),
             (dict(method="rnd", rnd_update_fraction=0.0), "rnd_update_fraction"),
             (dict(method="icm", reward_lr=-1.0), "reward_lr"),

@@ -34,7 +34,17 @@ __all__ = [
 
 LOGGERS = ("csv", "tensorboard", "wandb")
 #: The intrinsic rewards a run can train on (``--method``), and ``"random"``.
-METHODS = ("maxconddiv", "maxjdiv", "re3", "rise", "icm", "rnd", "random")
+METHODS = (
+    "maxconddiv",
+    "maxjdiv",
+    "kl",
+    "cmmd",
+    "re3",
+    "rise",
+    "icm",
+    "rnd",
+    "random",
+)
 
 
 class ConfigError(ValueError):
@@ -132,12 +142,16 @@ class RunConfig:
     #: ``"maxjdiv"``, ``"re3"``, ``"rise"``, ``"icm"``, ``"rnd"`` (see
     #: ``docs/training.md``); ``RandomConfig``'s is ``"random"``.
     method: str = "maxconddiv"
-    #: Half window of the CCSD estimate (maxconddiv, maxjdiv); ``None``: the
-    #: paper's Table 2 value.
+    #: Half window of the window divergence (maxconddiv, maxjdiv, kl, cmmd);
+    #: ``None``: the paper's Table 2 value.
     tau: int | None = None
-    #: Kernel width of the CCSD estimate (maxconddiv, maxjdiv); ``None``: the
-    #: paper's Table 2 value.
+    #: Kernel width of the window divergence (maxconddiv, maxjdiv, cmmd);
+    #: ``None``: the paper's Table 2 value.
     sigma: float | None = None
+    #: kl: the neighbour rank ``k`` of the k-NN conditional KL (``< tau``).
+    kl_k: int = 1
+    #: cmmd: the ridge ``lambda`` of the conditional MMD (``> 0``).
+    cmmd_lambda: float = 0.1
     #: re3, rise: the ``k`` of the k-NN distance.
     knn_k: int = 3
     #: re3, rise: states each env's k-NN memory keeps.
@@ -224,6 +238,14 @@ def check_config(config: RunConfig) -> None:
         check_int("tau", config.tau, 1)
     if config.sigma is not None:
         check_positive("sigma", config.sigma)
+    check_int("kl_k", config.kl_k, 1)
+    if config.method == "kl" and config.kl_k >= config.ccsd()[1]:
+        raise ConfigError(
+            "kl_k",
+            f"must be < tau={config.ccsd()[1]} (a half window's neighbours), "
+            f"got {config.kl_k}.",
+        )
+    check_positive("cmmd_lambda", config.cmmd_lambda)
     check_int("knn_k", config.knn_k, 1)
     check_int("knn_memory", config.knn_memory, 1)
     check_positive("rise_alpha", config.rise_alpha)

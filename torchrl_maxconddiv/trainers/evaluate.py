@@ -102,8 +102,13 @@ def finish_run(
     train_seconds: float,
     stats: TrainStats,
     logger: Any,
+    reward_counts: Mapping[str, int] | None = None,
 ) -> dict[str, Any]:
-    """The final evaluation, the figures, then ``metrics.json`` (last)."""
+    """The final evaluation, the figures, then ``metrics.json`` (last).
+
+    ``reward_counts`` (:meth:`IntrinsicReward.run_counts`) go into the metrics
+    as they are.
+    """
     # Closing a batched env (the collector's shutdown) sets torch's thread count
     # to min(initial, current + workers) in TorchRL 0.15: set the run's again.
     torch.set_num_threads(config.threads)
@@ -130,6 +135,7 @@ def finish_run(
         ),
         "train_visited_cells": int(stats.visited.sum()),
         "train_episodes": stats.episodes,
+        **dict(reward_counts or {}),
         "train_seconds": round(train_seconds, 3),
         "eval_seconds": round(eval_seconds, 3),
         "frames_per_second": round(frames / max(train_seconds, 1e-9), 1),

@@ -213,6 +213,7 @@ def _loop(config, run, build, checkpoint, stop_after_batches):
         train_seconds=train_seconds,
         stats=stats,
         logger=logger,
+        reward_counts=reward.run_counts(),
     )
 
 

@@ -70,6 +70,14 @@ class IntrinsicReward:
         metrics["train/reward_loss"] = total.item()
         return metrics
 
+    def run_counts(self) -> dict[str, int]:
+        """What the run reports in ``metrics.json`` about its reward:
+        ``reward_nonfinite_count``, the non-finite rewards written as 0 (the
+        k-NN KL's, ``--method kl``; 0 for the other window divergences), for
+        rewards that count them."""
+        count = getattr(self.transform, "nonfinite_count", None)
+        return {} if count is None else {"reward_nonfinite_count": int(count)}
+
     def state_dict(self) -> dict[str, Any]:
         """The loss's parameters and the optimiser's state (empty without loss)."""
         if self.loss is None:
@@ -101,6 +109,22 @@ def _maxjdiv(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
     sigma, tau = config.ccsd()
     transform = MaxCondDivTransform(
         tau, sigma, replace_reward=True, divergence="joint", method="exact"
+    )
+    return IntrinsicReward(transform)
+
+
+def _kl(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
+    sigma, tau = config.ccsd()
+    transform = MaxCondDivTransform(
+        tau, sigma, replace_reward=True, divergence="kl", k=config.kl_k
+    )
+    return IntrinsicReward(transform)
+
+
+def _cmmd(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
+    sigma, tau = config.ccsd()
+    transform = MaxCondDivTransform(
+        tau, sigma, replace_reward=True, divergence="cmmd", lam=config.cmmd_lambda
     )
     return IntrinsicReward(transform)
 
@@ -160,6 +184,8 @@ def _rnd(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
 REWARDS: dict[str, Callable[[RunConfig, EnvBase], IntrinsicReward]] = {
     "maxconddiv": _maxconddiv,
     "maxjdiv": _maxjdiv,
+    "kl": _kl,
+    "cmmd": _cmmd,
     "re3": _re3,
     "rise": _rise,
     "icm": _icm,
