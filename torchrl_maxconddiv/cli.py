@@ -1,11 +1,14 @@
-"""The ``maxconddiv`` command line: train, evaluate, thought-experiment, plot.
+"""The ``maxconddiv`` command line: train, compare, evaluate, thought-experiment,
+plot.
 
 ``maxconddiv train --env mountaincar`` trains the paper's agent on MaxCondDiv's
 reward (DQN for MountainCar and the maze, PPO for MuJoCo) into a run folder;
 ``--method`` trains the same agent on another intrinsic reward (``maxjdiv``,
-``re3``, ``rise``, ``icm``, ``rnd``), and ``--method random`` runs the random
-baseline with the same budget and evaluation. ``maxconddiv <command> --help``
-lists each command's options, and ``docs/training.md`` describes the run folder.
+``kl``, ``cmmd``, ``re3``, ``rise``, ``icm``, ``rnd``), and ``--method random``
+runs the random baseline with the same budget and evaluation. ``maxconddiv
+compare`` trains several methods at several seeds and summarises them.
+``maxconddiv <command> --help`` lists each command's options, and
+``docs/training.md`` describes the run folder.
 
 Bad arguments exit with code 2 and one line on stderr naming the argument.
 
@@ -29,7 +32,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from torchrl_maxconddiv.envs import ENV_NAMES
-from torchrl_maxconddiv.experiments import thought_experiment
+from torchrl_maxconddiv.experiments import compare, thought_experiment
 from torchrl_maxconddiv.trainers import (
     METHODS,
     ConfigError,
@@ -131,7 +134,7 @@ def _parser() -> _Parser:
         choices=METHODS,
         default=None,
         help="the intrinsic reward trained on: maxconddiv (default), maxjdiv, "
-        "re3, rise, icm, rnd; or random (uniform actions)",
+        "kl, cmmd, re3, rise, icm, rnd; or random (uniform actions)",
     )
     train_p.add_argument(
         "--frames",
@@ -202,6 +205,44 @@ def _parser() -> _Parser:
     )
     train_p.add_argument(
         "--quiet", action="store_true", default=None, help="no progress output"
+    )
+
+    compare_p = commands.add_parser(
+        "compare",
+        help="train several methods at several seeds on one env, and summarise",
+        description="Train every --methods at every --seeds on --env with the "
+        "same options (runs in DIR/runs/<method>-seed<S>), then write "
+        "DIR/summary.{json,csv,md}: per method and metric the mean over seeds "
+        "with a bootstrap 95%% interval, and the difference to random. Run it "
+        "again to continue an interrupted comparison: finished runs are read, "
+        "unfinished ones resume.",
+    )
+    compare_p.add_argument("--env", choices=ENV_NAMES, required=True)
+    compare_p.add_argument(
+        "--methods", nargs="+", choices=METHODS, required=True, metavar="METHOD"
+    )
+    compare_p.add_argument(
+        "--seeds",
+        nargs="+",
+        type=_int_at_least(0),
+        default=[0, 1, 2],
+        metavar="S",
+        help="seeds (default 0 1 2)",
+    )
+    compare_p.add_argument("--frames", type=_int_at_least(1), default=None, metavar="N")
+    compare_p.add_argument(
+        "--eval-steps", type=_int_at_least(1), default=None, metavar="N"
+    )
+    compare_p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any other config field, for every run that has it",
+    )
+    compare_p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    compare_p.add_argument(
+        "--quiet", action="store_true", help="no per-run progress output"
     )
 
     eval_p = commands.add_parser(
@@ -281,7 +322,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = _parser()
     try:
         args = parser.parse_args(argv)
-        command = {"train": _train, "evaluate": _evaluate, "plot": _plot}[args.command]
+        command = {
+            "train": _train,
+            "compare": _compare,
+            "evaluate": _evaluate,
+            "plot": _plot,
+        }[args.command]
         with warnings.catch_warnings():
             warnings.showwarning = _one_line_warning
             return command(args)
@@ -433,6 +479,52 @@ def _train(args: argparse.Namespace) -> int:
         return 130
     _print_metrics(metrics, folder.path / RunFolder.METRICS)
     return 0
+
+
+def _compare(args: argparse.Namespace) -> int:
+    classes = list(dict.fromkeys(config_class(args.env, m) for m in args.methods))
+    options: dict[str, Any] = {}
+    if args.frames is not None:
+        options["frames"] = args.frames
+    if args.eval_steps is not None:
+        options["eval_steps"] = args.eval_steps
+    if args.quiet:
+        options["progress_every"] = 0
+    for pair in args.set:
+        key, sep, text = pair.partition("=")
+        key = key.strip()
+        owners = [c for c in classes if key in {f.name for f in dataclasses.fields(c)}]
+        if not sep:
+            _fail("compare", f"argument --set: expected KEY=VALUE, got {pair!r}")
+        if not owners:
+            _fail("compare", f"argument --set: {key!r} is not an option of any run")
+        if key in ("env", "method", "seed", "frames", "eval_steps"):
+            _fail("compare", f"argument --set: {key!r} has its own option")
+        try:
+            options[key] = _parse_value(owners[0], key, text.strip())
+        except ValueError as exc:
+            _fail("compare", f"argument --set {key}: {exc}, got {text!r}")
+    try:
+        summary = compare.compare(
+            args.env,
+            args.methods,
+            args.seeds,
+            args.out,
+            options=options,
+            progress=None if args.quiet else print,
+        )
+    except ConfigError as exc:
+        _fail("compare", f"argument {_option_name(exc.field)}: {exc.reason}")
+    except ValueError as exc:
+        _fail("compare", str(exc))
+    except KeyboardInterrupt:
+        print(
+            f"{PROG} compare: interrupted; run the same command again to continue",
+            file=sys.stderr,
+        )
+        return 130
+    print((Path(args.out) / "summary.md").read_text(), end="")
+    return 0 if summary else 1
 
 
 def _saved_config(folder: RunFolder) -> RunConfig:

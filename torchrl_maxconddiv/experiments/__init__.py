@@ -6,6 +6,9 @@ Each experiment lives in its own module with a ``main(argv)`` entry point, run a
 - :mod:`torchrl_maxconddiv.experiments.thought_experiment`: the 2-D open-world
   thought experiment of Section 4.1 (Fig. 2, the "fireworks").
 
+:mod:`torchrl_maxconddiv.experiments.compare` (every method at every seed on
+one env, and its summary) runs as ``maxconddiv compare``.
+
 Modules are not imported here, so that ``python -m`` runs them without a
 double-import warning.
 """

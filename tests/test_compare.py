@@ -1,0 +1,178 @@
+"""``maxconddiv compare``: the runs, resuming, the summary and its intervals."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import torchrl_maxconddiv.experiments.compare as compare_module
+from torchrl_maxconddiv.cli import main
+from torchrl_maxconddiv.experiments.compare import (
+    bootstrap_interval,
+    compare,
+    run_folder,
+)
+from torchrl_maxconddiv.trainers import ConfigError, default_config, train
+
+TINY = dict(
+    frames=100,
+    num_envs=2,
+    frames_per_batch=50,
+    init_random_frames=50,
+    updates_per_batch=2,
+    batch_size=16,
+    eval_steps=50,
+    checkpoint_every=50,
+    checkpoint_eval_steps=0,
+    progress_every=0,
+)
+
+
+@pytest.fixture(scope="module")
+def two_by_two(tmp_path_factory):
+    out = tmp_path_factory.mktemp("compare")
+    lines = []
+    summary = compare(
+        "maze",
+        ["maxconddiv", "random"],
+        [0, 1],
+        out,
+        options=TINY,
+        progress=lines.append,
+    )
+    return out, summary, lines
+
+
+def test_every_run_is_trained_and_summarised(two_by_two):
+    out, summary, lines = two_by_two
+    assert len(lines) == 4 and all("training into" in line for line in lines)
+    for method in ("maxconddiv", "random"):
+        values = []
+        for seed in (0, 1):
+            metrics = json.loads(
+                (run_folder(out, method, seed) / "metrics.json").read_text()
+            )
+            assert metrics["method"] == method and metrics["seed"] == seed
+            assert metrics["frames"] == TINY["frames"]
+            values.append(metrics["visited_cells"])
+        stats = summary["per_method"][method]["visited_cells"]
+        assert stats["values"] == values
+        assert stats["mean"] == pytest.approx(np.mean(values))
+        low, high = stats["ci95"]
+        assert min(values) <= low <= stats["mean"] <= high <= max(values)
+    diff = summary["per_method"]["maxconddiv"]["visited_cells"]["minus_random"]
+    mean = lambda m: summary["per_method"][m]["visited_cells"]["mean"]  # noqa: E731
+    assert diff["mean"] == pytest.approx(mean("maxconddiv") - mean("random"))
+    assert "minus_random" not in summary["per_method"]["random"]["visited_cells"]
+    assert "coverage" in summary["metrics"]  # the maze's task metric
+
+
+def test_the_summary_files_agree(two_by_two):
+    out, summary, _ = two_by_two
+    assert json.loads((out / "summary.json").read_text()) == summary
+    with open(out / "summary.csv") as f:
+        rows = list(csv.DictReader(f))
+    row = next(
+        r for r in rows if r["method"] == "random" and r["metric"] == "visited_cells"
+    )
+    stats = summary["per_method"]["random"]["visited_cells"]
+    assert float(row["mean"]) == pytest.approx(stats["mean"])
+    assert float(row["ci95_low"]) == pytest.approx(stats["ci95"][0])
+    assert int(row["n_seeds"]) == 2
+    text = (out / "summary.md").read_text()
+    assert "| maxconddiv |" in text and "Difference of means to `random`" in text
+
+
+def test_a_second_call_reads_finished_runs_and_resumes_unfinished(
+    tmp_path, monkeypatch
+):
+    out = tmp_path / "cmp"
+    # maxconddiv seed 0: finished; seed 1: killed after a checkpoint; seed 2:
+    # killed before its first one (a folder with a config, no checkpoint).
+    compare("maze", ["maxconddiv"], [0], out, options=TINY, progress=None)
+    config = default_config("maze", "maxconddiv", seed=1, **TINY)
+    assert train(config, run_folder(out, "maxconddiv", 1), stop_after_batches=1) is None
+    early = dict(TINY, checkpoint_every=10_000)
+    config = default_config("maze", "maxconddiv", seed=2, **early)
+    train(config, run_folder(out, "maxconddiv", 2), stop_after_batches=1)
+    assert not list((run_folder(out, "maxconddiv", 2) / "checkpoints").glob("*.pt"))
+    calls, original = [], compare_module.train
+    monkeypatch.setattr(
+        compare_module,
+        "train",
+        lambda config, folder, resume=False: (
+            calls.append((config.seed, resume))
+            or original(config, folder, resume=resume)
+        ),
+    )
+    lines = []
+    summary = compare(
+        "maze", ["maxconddiv"], [0, 1, 2], out, options=TINY, progress=lines.append
+    )
+    assert calls == [(1, True), (2, False)]
+    assert "finished" in lines[0] and "resuming" in lines[1] and "training" in lines[2]
+    assert len(summary["per_method"]["maxconddiv"]["visited_cells"]["values"]) == 3
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, match",
+    [
+        (dict(options={"no_such_option": 1}), ConfigError, "no_such_option"),
+        (dict(options={"lr": -1.0}), ConfigError, "lr"),
+        (dict(options={"seed": 3}), ValueError, "seed"),
+        (dict(methods=["random", "random"]), ValueError, "repeat"),
+        (dict(seeds=[]), ValueError, "at least one"),
+        (dict(env="pong"), ValueError, "pong"),
+    ],
+)
+def test_bad_input_fails_before_any_run(tmp_path, kwargs, error, match):
+    args = dict(env="maze", methods=["maxconddiv", "random"], seeds=[0])
+    args.update(kwargs)
+    options = args.pop("options", TINY)
+    with pytest.raises(error, match=match):
+        compare(args["env"], args["methods"], args["seeds"], tmp_path, options=options)
+    assert not (tmp_path / "runs").exists()
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    st.lists(
+        st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False),
+        min_size=1,
+        max_size=12,
+    )
+)
+def test_bootstrap_interval_lies_within_the_values(values):
+    low, high = bootstrap_interval(values, samples=500)
+    assert min(values) - 1e-9 <= low <= high <= max(values) + 1e-9
+    assert (low, high) == bootstrap_interval(values, samples=500)  # seeded
+
+
+def test_bootstrap_interval_matches_the_normal_approximation():
+    # For many values the bootstrap interval of the mean is close to
+    # mean +- 1.96 * std / sqrt(n).
+    values = np.random.default_rng(7).normal(3.0, 2.0, size=400)
+    low, high = bootstrap_interval(values)
+    half = 1.96 * values.std(ddof=1) / np.sqrt(values.size)
+    assert low == pytest.approx(values.mean() - half, abs=0.08 * half)
+    assert high == pytest.approx(values.mean() + half, abs=0.08 * half)
+    assert bootstrap_interval([2.5]) == (2.5, 2.5)
+
+
+def test_cli_compare(tmp_path, capsys):
+    sets = [
+        f"--set={k}={v}"
+        for k, v in TINY.items()
+        if k not in ("frames", "eval_steps", "progress_every")
+    ]
+    argv = ["compare", "--env", "maze", "--methods", "maxconddiv", "random"]
+    argv += ["--seeds", "0", "--frames", "100", "--eval-steps", "50", "--quiet"]
+    assert main([*argv, *sets, "--out", str(tmp_path / "c")]) == 0
+    assert "| random |" in capsys.readouterr().out
+    assert main([*argv, "--set", "nope=1", "--out", str(tmp_path / "d")]) == 2
+    assert "--set" in capsys.readouterr().err

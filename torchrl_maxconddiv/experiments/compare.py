@@ -1,0 +1,333 @@
+"""``maxconddiv compare``: every method at every seed on one env, resumable, and
+a summary with bootstrap confidence intervals.
+
+Each (method, seed) is one run of :func:`~torchrl_maxconddiv.trainers.train`
+in ``<out>/runs/<method>-seed<seed>``, with the same options for every method
+(``default_config(env, method, seed=seed, **options)``: DQN on the discrete
+envs, PPO on MuJoCo, the random baseline for ``"random"``, which takes only
+the options it has: not the learner's). Calling
+:func:`compare` again continues where it stopped: finished runs are read, an
+unfinished run resumes from its newest checkpoint that loads, one killed
+before its first checkpoint starts again. Then :func:`summarize` writes
+``summary.json``, ``summary.csv`` and ``summary.md``: per method and metric,
+the mean over seeds with a percentile bootstrap 95 % interval (seeds
+resampled with replacement), and, when ``"random"`` is among the methods,
+each method's difference of means to it with its interval.
+
+Examples:
+    >>> import tempfile
+    >>> with tempfile.TemporaryDirectory() as out:
+    ...     summary = compare(
+    ...         "maze", ["maxconddiv", "random"], [0], out,
+    ...         options=dict(frames=100, num_envs=2, frames_per_batch=50,
+    ...                      init_random_frames=50, eval_steps=50,
+    ...                      checkpoint_eval_steps=0, progress_every=0),
+    ...         progress=None,
+    ...     )
+    >>> sorted(summary["methods"])
+    ['maxconddiv', 'random']
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import shutil
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from torchrl_maxconddiv.envs import env_facts
+from torchrl_maxconddiv.trainers import (
+    ConfigError,
+    RunFolder,
+    config_class,
+    default_config,
+    train,
+)
+from torchrl_maxconddiv.trainers.run_folder import atomic_write
+
+__all__ = ["METRICS", "bootstrap_interval", "compare", "summarize"]
+
+#: Metrics summarised for every env, then each task's own.
+METRICS = (
+    "visited_cells",
+    "visited_pct",
+    "entropy",
+    "train_visited_cells",
+    "frames_per_second",
+)
+_TASK_METRICS = {
+    "flag_rate": ("flag_rate",),
+    "maze": ("coverage", "reached_goal"),
+    "open_grid": ("coverage",),
+    "x_displacement": ("forward", "backward"),
+    "xy_distance": ("xy_distance",),
+}
+
+
+def run_folder(out: str | os.PathLike, method: str, seed: int) -> Path:
+    """Where ``compare`` puts the run of ``method`` at ``seed``."""
+    return Path(out) / "runs" / f"{method}-seed{seed}"
+
+
+def compare(
+    env: str,
+    methods: Sequence[str],
+    seeds: Sequence[int],
+    out: str | os.PathLike,
+    *,
+    options: Mapping[str, Any] | None = None,
+    progress: Callable[[str], None] | None = print,
+) -> dict[str, Any]:
+    """Trains every ``method`` at every seed on ``env``, then summarises.
+
+    Args:
+        env (str): an env name of :func:`~torchrl_maxconddiv.envs.make_env`.
+        methods (sequence of str): ``--method`` names
+            (:data:`~torchrl_maxconddiv.trainers.METHODS`).
+        seeds (sequence of int): the seeds, the same for every method.
+        out (path): the comparison folder (``runs/``, the summaries).
+
+    Keyword Args:
+        options (mapping, optional): config fields for every run
+            (``frames``, ``eval_steps``...); each run takes those of its config
+            class, and one that no compared config has raises ``ConfigError``.
+            Defaults to none (the defaults).
+        progress (callable, optional): called with one line per run started,
+            resumed or found finished. ``None``: quiet. Defaults to ``print``.
+
+    Returns:
+        the summary (also in ``<out>/summary.json``).
+    """
+    if not methods or not seeds:
+        raise ValueError("compare needs at least one method and one seed.")
+    if len(set(methods)) != len(methods) or len(set(seeds)) != len(seeds):
+        raise ValueError(f"methods and seeds must not repeat: {methods}, {seeds}.")
+    env_facts(env)  # a clear error for an unknown env, before any run
+    options = dict(options or {})
+    for key in ("env", "method", "seed"):
+        if key in options:
+            raise ValueError(f"options: {key!r} is set by compare itself.")
+    classes = {method: config_class(env, method) for method in methods}
+    fields = {m: {f.name for f in dataclasses.fields(c)} for m, c in classes.items()}
+    for key in options:
+        if not any(key in names for names in fields.values()):
+            raise ConfigError(key, "is not an option of any compared method.")
+    configs = {  # each gets the options it has (the random baseline: no DQN's)
+        (method, seed): default_config(
+            env,
+            method,
+            seed=seed,
+            **{k: v for k, v in options.items() if k in fields[method]},
+        )
+        for method in methods
+        for seed in seeds
+    }
+    for config in configs.values():
+        config.check()  # every config is valid before the first run starts
+    say = progress or (lambda line: None)
+    total = len(configs)
+    for i, ((method, seed), config) in enumerate(configs.items(), 1):
+        folder = run_folder(out, method, seed)
+        run = RunFolder(folder)
+        tag = f"[{i}/{total}] {method} seed {seed}"
+        if run.is_finished():
+            say(f"{tag}: finished, read from {folder}")
+            continue
+        if run.latest_checkpoint() is not None:
+            say(f"{tag}: resuming {folder}")
+            train(config, folder, resume=True)
+            continue
+        if folder.exists():  # killed before its first checkpoint
+            shutil.rmtree(folder)
+        say(f"{tag}: training into {folder}")
+        train(config, folder)
+    return summarize(out, env=env, methods=methods, seeds=seeds, options=options)
+
+
+def bootstrap_interval(
+    values: Sequence[float],
+    *,
+    statistic: Callable[[np.ndarray], np.ndarray] | None = None,
+    samples: int = 10_000,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """The percentile bootstrap 95 % interval of the mean of ``values``.
+
+    ``values`` are resampled with replacement ``samples`` times (a seeded
+    generator: the same interval every call). One value gives ``(v, v)``.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim != 1 or values.size == 0:
+        raise ValueError(f"values must be a non-empty 1-d sequence, got {values!r}.")
+    rng = np.random.default_rng(seed)
+    draws = values[rng.integers(0, values.size, size=(samples, values.size))]
+    means = draws.mean(axis=1) if statistic is None else statistic(draws)
+    low, high = np.percentile(means, [2.5, 97.5])
+    return float(low), float(high)
+
+
+def _difference_interval(
+    values: np.ndarray, baseline: np.ndarray, samples: int = 10_000
+) -> tuple[float, float]:
+    """Bootstrap 95 % interval of ``mean(values) - mean(baseline)``, each
+    resampled on its own (the runs of two methods are not paired)."""
+    rng = np.random.default_rng(1)
+    a = values[rng.integers(0, values.size, size=(samples, values.size))].mean(1)
+    b = baseline[rng.integers(0, baseline.size, size=(samples, baseline.size))]
+    low, high = np.percentile(a - b.mean(1), [2.5, 97.5])
+    return float(low), float(high)
+
+
+def summarize(
+    out: str | os.PathLike,
+    *,
+    env: str,
+    methods: Sequence[str],
+    seeds: Sequence[int],
+    options: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Reads the finished runs of ``compare`` and writes the summaries.
+
+    Raises ``FileNotFoundError`` naming the first run that is not finished.
+    """
+    out = Path(out)
+    keys = METRICS + _TASK_METRICS[env_facts(env).task]
+    runs, per_method = [], {}
+    for method in methods:
+        rows = []
+        for seed in seeds:
+            folder = run_folder(out, method, seed)
+            path = folder / RunFolder.METRICS
+            if not path.is_file():
+                raise FileNotFoundError(f"{folder} is not a finished run.")
+            metrics = json.loads(path.read_text())
+            row = {"method": method, "seed": seed, "frames": metrics["frames"]}
+            row |= {k: metrics.get(k) for k in keys}
+            rows.append(row)
+        runs += rows
+        per_method[method] = {}
+        for key in keys:
+            values = [float(r[key]) for r in rows if r[key] is not None]
+            if not values:
+                continue
+            low, high = bootstrap_interval(values)
+            per_method[method][key] = {
+                "mean": float(np.mean(values)),
+                "ci95": [low, high],
+                "values": values,
+            }
+    if "random" in methods:
+        for method in methods:
+            for key, stats in per_method[method].items():
+                base = per_method["random"].get(key)
+                if method == "random" or base is None:
+                    continue
+                values, baseline = np.array(stats["values"]), np.array(base["values"])
+                stats["minus_random"] = {
+                    "mean": float(values.mean() - baseline.mean()),
+                    "ci95": list(_difference_interval(values, baseline)),
+                }
+    summary = {
+        "env": env,
+        "methods": list(methods),
+        "seeds": list(seeds),
+        "options": dict(options or {}),
+        "metrics": list(keys),
+        "runs": runs,
+        "per_method": per_method,
+    }
+    _write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    atomic_write(out / "summary.csv", lambda tmp: _write_csv(tmp, per_method, keys))
+    _write_text(out / "summary.md", _markdown(summary))
+    return summary
+
+
+def _write_text(path: Path, text: str) -> None:
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
+def _write_csv(path: str, per_method: Mapping, keys: Sequence[str]) -> None:
+    rows = []
+    for method, stats in per_method.items():
+        for key in keys:
+            if key not in stats:
+                continue
+            s = stats[key]
+            diff = s.get("minus_random", {})
+            rows.append(
+                {
+                    "method": method,
+                    "metric": key,
+                    "mean": s["mean"],
+                    "ci95_low": s["ci95"][0],
+                    "ci95_high": s["ci95"][1],
+                    "n_seeds": len(s["values"]),
+                    "minus_random": diff.get("mean", ""),
+                    "minus_random_ci95_low": diff.get("ci95", ["", ""])[0],
+                    "minus_random_ci95_high": diff.get("ci95", ["", ""])[1],
+                }
+            )
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def _fmt(value: float) -> str:
+    return "nan" if not math.isfinite(value) else f"{value:.4g}"
+
+
+def _markdown(summary: Mapping[str, Any]) -> str:
+    keys = list(summary["metrics"])
+    lines = [
+        f"# Comparison on {summary['env']}",
+        "",
+        f"Methods: {', '.join(summary['methods'])}; seeds: "
+        f"{', '.join(map(str, summary['seeds']))}; options: "
+        f"`{json.dumps(summary['options'])}`.",
+        "",
+        "Mean over seeds [bootstrap 95 % interval].",
+        "",
+        "| method | " + " | ".join(keys) + " |",
+        "|---|" + "---|" * len(keys),
+    ]
+    for method, stats in summary["per_method"].items():
+        cells = []
+        for key in keys:
+            s = stats.get(key)
+            cells.append(
+                ""
+                if s is None
+                else f"{_fmt(s['mean'])} [{_fmt(s['ci95'][0])}, {_fmt(s['ci95'][1])}]"
+            )
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    if "random" in summary["methods"]:
+        lines += [
+            "",
+            "Difference of means to `random` [bootstrap 95 % interval; the runs "
+            "of two methods resampled apart].",
+            "",
+            "| method | " + " | ".join(keys) + " |",
+            "|---|" + "---|" * len(keys),
+        ]
+        for method, stats in summary["per_method"].items():
+            if method == "random":
+                continue
+            cells = []
+            for key in keys:
+                d = stats.get(key, {}).get("minus_random")
+                cells.append(
+                    ""
+                    if d is None
+                    else f"{_fmt(d['mean'])} [{_fmt(d['ci95'][0])}, "
+                    f"{_fmt(d['ci95'][1])}]"
+                )
+            lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
