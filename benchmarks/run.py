@@ -476,8 +476,10 @@ def main(argv: list[str] | None = None) -> int:
         f"## Per env-step cost ({args.device}, ms per env and step; full windows)",
         "",
         "Threads: torch's intra-op setting above; the CPU kernel (`step_kernel`, "
-        "and the transform on CPU) splits B >= 2 envs into as many parallel "
-        "chunks. `naive` is NumPy (its BLAS may thread too).",
+        "and the transform on CPU) splits B >= 2 envs into up to that many "
+        "parallel chunks, one per `_cpu_kernel.WORK_PER_THREAD` window entries "
+        "(`B * 2tau * d`), else runs in one thread. `naive` is NumPy (its BLAS "
+        "may thread too).",
         "",
         md_table(steps),
     ]
