@@ -176,3 +176,11 @@ def test_cli_compare(tmp_path, capsys):
     assert "| random |" in capsys.readouterr().out
     assert main([*argv, "--set", "nope=1", "--out", str(tmp_path / "d")]) == 2
     assert "--set" in capsys.readouterr().err
+
+
+def test_the_comparison_figures_are_drawn(two_by_two):
+    out, summary, _ = two_by_two
+    assert summary["figures"] == ["curves.png", "visits.png"]
+    for name in summary["figures"]:
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "![visits.png](visits.png)" in (out / "summary.md").read_text()

@@ -8,6 +8,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from tensordict import TensorDict
 
 from torchrl_maxconddiv.envs import MAZE_WALLS, make_env
@@ -315,3 +317,24 @@ def test_every_env_name_has_its_grid_and_task_in_the_registry():
         assert facts.task in tasks, name
         assert EVAL_GRIDS[name] is facts.grid
     assert set(EVAL_GRIDS) == set(ENV_FACTS)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 300), st.integers(0, 2**31 - 1))
+def test_visit_counts_count_every_state_once(n, seed):
+    from torchrl_maxconddiv.evaluation import visit_counts
+
+    grid = EVAL_GRIDS["mountaincar"]
+    rng = np.random.default_rng(seed)
+    # states inside and outside the box (outside ones fall in edge cells)
+    states = rng.uniform([-1.5, -0.1], [0.9, 0.1], size=(n, 2))
+    counts = visit_counts(states, grid)
+    assert counts.shape == grid.bins and counts.sum() == n
+    assert (counts > 0).sum() == visited_cells(states, grid)
+    # each state's cell, counted by hand
+    expected = np.zeros(grid.bins, dtype=np.int64)
+    for x, v in states:
+        i = min(max(int(np.floor((x + 1.2) / 1.8 * 12)), 0), 11)
+        j = min(max(int(np.floor((v + 0.07) / 0.14 * 11)), 0), 10)
+        expected[i, j] += 1
+    np.testing.assert_array_equal(counts, expected)

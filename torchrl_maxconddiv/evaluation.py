@@ -52,6 +52,7 @@ __all__ = [
     "maze_coverage",
     "mountaincar_flag_rate",
     "rollout_episodes",
+    "visit_counts",
     "visited_cells",
     "visited_pct",
     "x_displacement",
@@ -96,6 +97,14 @@ def cell_indices(states: np.ndarray, grid: Grid) -> np.ndarray:
 def _flat_cells(states: np.ndarray, grid: Grid) -> np.ndarray:
     cells = cell_indices(states, grid)
     return np.ravel_multi_index(tuple(cells.T), grid.bins)
+
+
+def visit_counts(states: np.ndarray, grid: Grid) -> np.ndarray:
+    """How many states fall in each cell: an int64 array of shape ``grid.bins``
+    (its non-zero entries are :func:`visited_cells`)."""
+    counts = np.zeros(grid.n_cells, dtype=np.int64)
+    np.add.at(counts, _flat_cells(states, grid), 1)
+    return counts.reshape(grid.bins)
 
 
 def visited_cells(states: np.ndarray, grid: Grid) -> int:

@@ -12,7 +12,9 @@ before its first checkpoint starts again. Then :func:`summarize` writes
 ``summary.json``, ``summary.csv`` and ``summary.md``: per method and metric,
 the mean over seeds with a percentile bootstrap 95 % interval (seeds
 resampled with replacement), and, when ``"random"`` is among the methods,
-each method's difference of means to it with its interval.
+each method's difference of means to it with its interval; and two figures,
+``curves.png`` (visited cells over training, mean and range over seeds) and
+``visits.png`` (each method's evaluation states on the env's grid).
 
 Examples:
     >>> import tempfile
@@ -50,7 +52,13 @@ from torchrl_maxconddiv.trainers import (
     default_config,
     train,
 )
-from torchrl_maxconddiv.trainers.run_folder import atomic_write
+from torchrl_maxconddiv.trainers.logs import read_scalars
+from torchrl_maxconddiv.trainers.plots import plot_method_curves, plot_method_visits
+from torchrl_maxconddiv.trainers.run_folder import (
+    EVAL_STATES,
+    atomic_write,
+    load_episodes,
+)
 
 __all__ = ["METRICS", "bootstrap_interval", "compare", "summarize"]
 
@@ -243,10 +251,35 @@ def summarize(
         "runs": runs,
         "per_method": per_method,
     }
+    summary["figures"] = _figures(out, env, methods, seeds)
     _write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     atomic_write(out / "summary.csv", lambda tmp: _write_csv(tmp, per_method, keys))
     _write_text(out / "summary.md", _markdown(summary))
     return summary
+
+
+def _figures(
+    out: Path, env: str, methods: Sequence[str], seeds: Sequence[int]
+) -> list[str]:
+    """``curves.png`` (visited cells over training, from the CSV logs) and
+    ``visits.png`` (each method's evaluation states, all seeds pooled) where
+    the runs have what they need; the names of those written."""
+    folders = {m: [RunFolder(run_folder(out, m, s)) for s in seeds] for m in methods}
+    written = []
+    if all(read_scalars(f) for runs in folders.values() for f in runs):
+        plot_method_curves(folders, out / "curves.png")
+        written.append("curves.png")
+    states_files = [f.path / EVAL_STATES for runs in folders.values() for f in runs]
+    if all(path.is_file() for path in states_files):
+        states = {
+            method: np.concatenate(
+                [np.concatenate(load_episodes(f.path / EVAL_STATES)) for f in runs]
+            )
+            for method, runs in folders.items()
+        }
+        plot_method_visits(env, states, out / "visits.png")
+        written.append("visits.png")
+    return written
 
 
 def _write_text(path: Path, text: str) -> None:
@@ -308,6 +341,9 @@ def _markdown(summary: Mapping[str, Any]) -> str:
                 else f"{_fmt(s['mean'])} [{_fmt(s['ci95'][0])}, {_fmt(s['ci95'][1])}]"
             )
         lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    figures = summary.get("figures", [])
+    if figures:
+        lines += ["", " ".join(f"![{name}]({name})" for name in figures)]
     if "random" in summary["methods"]:
         lines += [
             "",

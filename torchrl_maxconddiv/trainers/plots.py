@@ -4,23 +4,33 @@
   cumulative count, and the small evaluation of each checkpoint) and the
   cumulative intrinsic reward per episode, from the run's CSV logs;
 - :func:`plot_states`: the evaluation's visited states on the env's grid;
-- :func:`plot_kde`: their kernel density (the paper's Figs. 3-4 heatmaps).
+- :func:`plot_kde`: their kernel density (the paper's Figs. 3-4 heatmaps);
+- :func:`plot_method_curves`, :func:`plot_method_visits`: a comparison of
+  methods (several seeds each): visited cells over training, and where each
+  method's evaluation went.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from torchrl_maxconddiv.envs import env_facts
-from torchrl_maxconddiv.evaluation import EVAL_GRIDS, kde_grid
+from torchrl_maxconddiv.evaluation import EVAL_GRIDS, kde_grid, visit_counts
 from torchrl_maxconddiv.trainers.logs import read_scalars
 from torchrl_maxconddiv.trainers.run_folder import RunFolder
 
-__all__ = ["kde_extent", "plot_kde", "plot_learning_curves", "plot_states"]
+__all__ = [
+    "kde_extent",
+    "plot_kde",
+    "plot_learning_curves",
+    "plot_method_curves",
+    "plot_method_visits",
+    "plot_states",
+]
 
 #: Axis labels of the evaluation grids' dimensions (``EVAL_GRIDS``).
 _AXES = {
@@ -176,3 +186,82 @@ def plot_kde(
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def _save(fig, plt, path: str | os.PathLike) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def plot_method_curves(
+    runs: Mapping[str, Sequence[RunFolder]], path: str | os.PathLike
+) -> Path:
+    """Visited cells over training per method (PNG), from the runs' CSV logs.
+
+    ``runs``: method -> its run folders (one per seed). Left: the training
+    data's cumulative ``train/visited_cells``; right: the small evaluation of
+    each checkpoint, ``checkpoint/visited_cells``. A line is the mean over
+    seeds at the frames every seed logged, the band their minimum to maximum.
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    keys = ("train/visited_cells", "checkpoint/visited_cells")
+    for k, (method, folders) in enumerate(runs.items()):
+        for ax, key in zip(axes, keys, strict=True):
+            series = [read_scalars(folder).get(key) for folder in folders]
+            series = [s for s in series if s is not None and len(s[0])]
+            if not series:
+                continue
+            length = min(len(steps) for steps, _ in series)
+            steps = series[0][0][:length]
+            values = np.stack([v[:length] for _, v in series])
+            ax.plot(steps, values.mean(0), color=f"C{k}", label=method)
+            ax.fill_between(
+                steps, values.min(0), values.max(0), color=f"C{k}", alpha=0.2
+            )
+    axes[0].set_title("training data: cells visited so far")
+    axes[1].set_title("policy at each checkpoint: cells visited")
+    for ax in axes:
+        ax.set_xlabel("frames")
+        ax.set_ylabel("visited cells")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, plt, path)
+
+
+def plot_method_visits(
+    env_name: str,
+    states: Mapping[str, np.ndarray],
+    path: str | os.PathLike,
+) -> Path:
+    """Where each method's evaluation went (PNG): one panel per method, the
+    ``log(1 + visits)`` of its ``[T, D]`` states on the env's grid (the
+    evaluation's cells, :func:`~torchrl_maxconddiv.evaluation.visit_counts`),
+    on one colour scale."""
+    grid = EVAL_GRIDS[env_name]
+    if len(grid.dims) != 2:  # pragma: no cover - every default grid is 2-D
+        raise ValueError(f"{env_name}'s grid is not 2-D.")
+    counts = {m: np.log1p(visit_counts(s, grid)) for m, s in states.items()}
+    top = max(float(c.max()) for c in counts.values()) or 1.0
+    plt = _pyplot()
+    n = len(counts)
+    fig, axes = plt.subplots(1, n, figsize=(2.6 * n + 0.8, 2.8), squeeze=False)
+    xlabel, ylabel = _AXES.get(env_name, ("state[0]", "state[1]"))
+    for ax, (method, c) in zip(axes[0], counts.items(), strict=True):
+        image = ax.imshow(
+            c.T,
+            origin="lower",
+            extent=(grid.lows[0], grid.highs[0], grid.lows[1], grid.highs[1]),
+            aspect="auto",
+            vmin=0.0,
+            vmax=top,
+            cmap="viridis",
+        )
+        ax.set_title(f"{method}: {int((c > 0).sum())} cells", fontsize=8)
+        ax.set_xlabel(xlabel, fontsize=7)
+    axes[0][0].set_ylabel(ylabel, fontsize=7)
+    fig.colorbar(image, ax=axes[0].tolist(), label="log(1 + visits)")
+    return _save(fig, plt, path)
