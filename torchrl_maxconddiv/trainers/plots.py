@@ -263,5 +263,6 @@ def plot_method_visits(
         ax.set_title(f"{method}: {int((c > 0).sum())} cells", fontsize=8)
         ax.set_xlabel(xlabel, fontsize=7)
     axes[0][0].set_ylabel(ylabel, fontsize=7)
+    fig.subplots_adjust(bottom=0.2, top=0.88, left=0.08)
     fig.colorbar(image, ax=axes[0].tolist(), label="log(1 + visits)")
     return _save(fig, plt, path)
