@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Maze (Section 4.2): Q-learning on MaxCondDiv's reward alone against the random
-# policy with the same budget, seeds 0-2, 50,000 frames (the paper's 50 episodes
-# of 1,000 steps; 4 envs x 12,500 steps here), and an evaluation of 50,000 steps
+# policy with the same budget, seeds 0-2, 50,000 frames (the paper trains 100
+# episodes, about 50,000 steps; 4 envs x 12,500 steps here), and an evaluation of 50,000 steps
 # (the paper records 50,000 steps, reset to the start every 1,000).
 # Three groups:
 #   maxconddiv          the default DQN (an MLP on the scaled (row, col))
