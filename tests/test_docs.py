@@ -143,3 +143,32 @@ def test_demo_runs():
         cwd=ROOT,
     ).stdout
     assert "all finite: True" in out
+
+
+def test_transform_page_signature_is_the_class_signature():
+    # docs/transform.md opens with MaxCondDivTransform's signature written out:
+    # every parameter, in order, with its default, as the class has them.
+    import inspect
+
+    from torchrl_maxconddiv import MaxCondDivTransform
+
+    text = (ROOT / "docs" / "transform.md").read_text()
+    block = re.search(r"MaxCondDivTransform\((.*?)\n\)", text, re.S).group(1)
+    written = []
+    for item in block.replace("\n", " ").split(","):
+        item = item.strip()
+        if item in ("", "*"):
+            continue
+        name, _, default = item.partition("=")
+        written.append((name.strip(), default.strip() or None))
+    params = inspect.signature(MaxCondDivTransform).parameters.values()
+    actual = [
+        (p.name, None if p.default is inspect.Parameter.empty else repr(p.default))
+        for p in params
+    ]
+    normalise = {'"': "'"}
+    written = [
+        (n, None if d is None else d.translate(str.maketrans(normalise)))
+        for n, d in written
+    ]
+    assert written == actual
