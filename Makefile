@@ -16,8 +16,7 @@ demo: setup
 	rm -rf runs/demo-maxconddiv runs/demo-random
 	$(PYTHON) -m torchrl_maxconddiv.cli train --env mountaincar --frames 20000 --out runs/demo-maxconddiv --quiet
 	$(PYTHON) -m torchrl_maxconddiv.cli train --env mountaincar --frames 20000 --method random --out runs/demo-random --quiet
-	@echo "== MaxCondDiv (DQN) ==" && cat runs/demo-maxconddiv/metrics.json
-	@echo "== random ==" && cat runs/demo-random/metrics.json
+	$(PYTHON) -m torchrl_maxconddiv.cli plot runs/demo-maxconddiv runs/demo-random --out runs/demo
 
 lint:
 	$(PYTHON) -m ruff check .

@@ -346,8 +346,22 @@ class TestEvaluateAndPlot:
     def test_plot_one_and_two_runs(self, tiny_run, tmp_path, capsys):
         assert main(["plot", str(tiny_run), "--out", str(tmp_path)]) == 0
         assert (tmp_path / "learning_curves.png").stat().st_size > 0
+        capsys.readouterr()
         assert main(["plot", str(tiny_run), str(tiny_run), "--out", str(tmp_path)]) == 0
         assert (tmp_path / "comparison.png").stat().st_size > 0
+        # two finished runs of one env: the side-by-side picture and a table
+        out = capsys.readouterr().out.splitlines()
+        metrics = json.loads((tiny_run / "metrics.json").read_text())
+        header, first, second = (line.split() for line in out[1:4])
+        assert header == ["run", "visited_cells", "entropy", "flag_rate"]
+        assert first == second == [
+            tiny_run.name,
+            str(metrics["visited_cells"]),
+            f"{metrics['entropy']:.3g}",
+            f"{metrics['flag_rate']:.3g}",
+        ]
+        png = (tmp_path / "side_by_side.png").read_bytes()
+        assert png[:8] == b"\x89PNG\r\n\x1a\n"
         assert main(["plot", str(tmp_path)]) == 2
         assert "no CSV logs" in one_error_line(capsys)
 

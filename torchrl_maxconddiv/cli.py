@@ -31,7 +31,8 @@ from typing import Any, Literal, get_args, get_origin, get_type_hints
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from torchrl_maxconddiv.envs import ENV_NAMES
+from torchrl_maxconddiv.envs import ENV_NAMES, env_facts
+from torchrl_maxconddiv.evaluation import TASK_METRICS
 from torchrl_maxconddiv.experiments import compare, thought_experiment
 from torchrl_maxconddiv.trainers import (
     METHODS,
@@ -50,6 +51,7 @@ from torchrl_maxconddiv.trainers.evaluate import EVAL_SEED_OFFSET
 from torchrl_maxconddiv.trainers.plots import (
     plot_kde,
     plot_learning_curves,
+    plot_side_by_side,
     plot_states,
 )
 from torchrl_maxconddiv.trainers.run_folder import (
@@ -301,7 +303,10 @@ def _parser() -> _Parser:
         help="learning curves of one or several runs",
         description="Visited cells over training (training data and each "
         "checkpoint's policy) and the intrinsic return per episode, from the "
-        "runs' CSV logs; several runs are overlaid (e.g. maxconddiv and random).",
+        "runs' CSV logs; several runs are overlaid (e.g. maxconddiv and random). "
+        "Several finished runs of one env also get side_by_side.png (their "
+        "evaluation heatmaps on the same axes, MountainCar's flag marked, and "
+        "their learning curves) and a table of their metrics.",
     )
     plot_p.add_argument("runs", type=Path, nargs="+", metavar="RUN", help="run folders")
     plot_p.add_argument(
@@ -645,7 +650,29 @@ def _plot(args: argparse.Namespace) -> int:
         _fail("plot", f"argument --out: {exc}")
     path = plot_learning_curves(folders, Path(out) / name)
     print(f"wrote {path}")
+    finished = [f for f in folders if f.is_finished()]
+    if len(folders) > 1 and len(finished) == len(folders):
+        metrics = [f.read_metrics() for f in folders]
+        if len({m["env"] for m in metrics}) == 1:
+            keys = (
+                "visited_cells",
+                "entropy",
+                *TASK_METRICS[env_facts(metrics[0]["env"]).task],
+            )
+            width = max(len(f.path.name) for f in folders)
+            print(f"{'run':<{width}}  " + "  ".join(f"{k:>13}" for k in keys))
+            for f, m in zip(folders, metrics, strict=True):
+                cells = "  ".join(f"{_cell(m.get(k)):>13}" for k in keys)
+                print(f"{f.path.name:<{width}}  {cells}")
+            side = plot_side_by_side(folders, Path(out) / "side_by_side.png")
+            print(f"wrote {side}")
     return 0
+
+
+def _cell(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.3g}"
+    return str(value)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -41,6 +41,8 @@ from torchrl_maxconddiv.grid import Grid
 
 __all__ = [
     "EVAL_GRIDS",
+    "MOUNTAINCAR_FLAG",
+    "TASK_METRICS",
     "Grid",
     "cell_entropy",
     "cell_indices",
@@ -162,8 +164,23 @@ def _episodes(episodes: Iterable[np.ndarray], ndim: int) -> list[np.ndarray]:
     return out
 
 
+#: The metrics each ``EnvFacts.task`` adds to :func:`evaluate_episodes`'s.
+TASK_METRICS: dict[str, tuple[str, ...]] = {
+    "flag_rate": ("flag_rate",),
+    "maze": ("coverage", "reached_goal"),
+    "open_grid": ("coverage",),
+    "x_displacement": ("forward", "backward"),
+    "xy_distance": ("xy_distance",),
+}
+
+#: MountainCar's flag position (gymnasium's ``goal_position``).
+MOUNTAINCAR_FLAG = 0.5
+
+
 def mountaincar_flag_rate(
-    episodes_x: Iterable[np.ndarray], threshold: float = 0.5, within: int = 400
+    episodes_x: Iterable[np.ndarray],
+    threshold: float = MOUNTAINCAR_FLAG,
+    within: int = 400,
 ) -> float:
     """Fraction of episodes whose x reaches ``threshold`` within ``within`` steps.
 

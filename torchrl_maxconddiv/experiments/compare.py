@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from torchrl_maxconddiv.envs import env_facts
+from torchrl_maxconddiv.evaluation import TASK_METRICS
 from torchrl_maxconddiv.trainers import (
     ConfigError,
     RunFolder,
@@ -70,13 +71,6 @@ METRICS = (
     "train_visited_cells",
     "frames_per_second",
 )
-_TASK_METRICS = {
-    "flag_rate": ("flag_rate",),
-    "maze": ("coverage", "reached_goal"),
-    "open_grid": ("coverage",),
-    "x_displacement": ("forward", "backward"),
-    "xy_distance": ("xy_distance",),
-}
 
 
 def run_folder(out: str | os.PathLike, method: str, seed: int) -> Path:
@@ -206,7 +200,7 @@ def summarize(
     Raises ``FileNotFoundError`` naming the first run that is not finished.
     """
     out = Path(out)
-    keys = METRICS + _TASK_METRICS[env_facts(env).task]
+    keys = METRICS + TASK_METRICS[env_facts(env).task]
     runs, per_method = [], {}
     for method in methods:
         rows = []

@@ -7,7 +7,10 @@
 - :func:`plot_kde`: their kernel density (the paper's Figs. 3-4 heatmaps);
 - :func:`plot_method_curves`, :func:`plot_method_visits`: a comparison of
   methods (several seeds each): visited cells over training, and where each
-  method's evaluation went.
+  method's evaluation went;
+- :func:`plot_side_by_side`: a few runs of one env in one picture (their
+  evaluation heatmaps on the same axes, MountainCar's flag marked, and their
+  learning curves): ``make demo``'s figure.
 """
 
 from __future__ import annotations
@@ -19,7 +22,12 @@ from pathlib import Path
 import numpy as np
 
 from torchrl_maxconddiv.envs import env_facts
-from torchrl_maxconddiv.evaluation import EVAL_GRIDS, kde_grid, visit_counts
+from torchrl_maxconddiv.evaluation import (
+    EVAL_GRIDS,
+    MOUNTAINCAR_FLAG,
+    kde_grid,
+    visit_counts,
+)
 from torchrl_maxconddiv.trainers.logs import read_scalars
 from torchrl_maxconddiv.trainers.run_folder import RunFolder
 
@@ -29,6 +37,7 @@ __all__ = [
     "plot_learning_curves",
     "plot_method_curves",
     "plot_method_visits",
+    "plot_side_by_side",
     "plot_states",
 ]
 
@@ -265,4 +274,62 @@ def plot_method_visits(
     axes[0][0].set_ylabel(ylabel, fontsize=7)
     fig.subplots_adjust(bottom=0.2, top=0.88, left=0.08)
     fig.colorbar(image, ax=axes[0].tolist(), label="log(1 + visits)")
+    return _save(fig, plt, path)
+
+
+def plot_side_by_side(runs: Sequence[RunFolder], path: str | os.PathLike) -> Path:
+    """Runs of one env in one PNG: each run's evaluation states as
+    ``log(1 + visits)`` on the env's grid (same axes and colour scale;
+    MountainCar's flag as a dashed line), then every run's
+    ``train/visited_cells`` against frames. Reads each run's
+    ``config.json``, ``evaluation_states.npz`` and CSV logs."""
+    from torchrl_maxconddiv.trainers.run_folder import EVAL_STATES, load_episodes
+
+    envs = {run.read_config()["config"]["env"] for run in runs}
+    if len(envs) != 1:
+        raise ValueError(f"runs of one env only, got {sorted(envs)}.")
+    (env_name,) = envs
+    grid = EVAL_GRIDS[env_name]
+    counts = [
+        (
+            run.path.name,
+            np.log1p(
+                visit_counts(
+                    np.concatenate(load_episodes(run.path / EVAL_STATES)), grid
+                )
+            ),
+        )
+        for run in runs
+    ]
+    top = max(float(c.max()) for _, c in counts) or 1.0
+    plt = _pyplot()
+    n = len(runs)
+    fig, axes = plt.subplots(1, n + 1, figsize=(3.2 * (n + 1), 3.2))
+    xlabel, ylabel = _AXES.get(env_name, ("state[0]", "state[1]"))
+    for ax, (name, c) in zip(axes[:n], counts, strict=True):
+        image = ax.imshow(
+            c.T,
+            origin="lower",
+            extent=(grid.lows[0], grid.highs[0], grid.lows[1], grid.highs[1]),
+            aspect="auto",
+            vmin=0.0,
+            vmax=top,
+            cmap="viridis",
+        )
+        if env_name == "mountaincar":
+            ax.axvline(MOUNTAINCAR_FLAG, color="red", ls="--", lw=1, label="flag")
+            ax.legend(fontsize=7, loc="upper left")
+        ax.set_title(f"{name}: {int((c > 0).sum())} cells", fontsize=8)
+        ax.set_xlabel(xlabel, fontsize=8)
+    axes[0].set_ylabel(ylabel, fontsize=8)
+    fig.colorbar(image, ax=axes[n - 1], label="log(1 + visits)")
+    curves = axes[n]
+    for k, run in enumerate(runs):
+        scalars = read_scalars(run).get("train/visited_cells")
+        if scalars is not None:
+            curves.plot(*scalars, color=f"C{k}", label=run.path.name)
+    curves.set_xlabel("frames", fontsize=8)
+    curves.set_ylabel("cells visited in training", fontsize=8)
+    curves.legend(fontsize=7)
+    fig.tight_layout()
     return _save(fig, plt, path)

@@ -185,6 +185,10 @@ class RunFolder:
         policies = sorted(self.checkpoints.glob("policy_frames_*.pt"))
         return policies[-1] if policies else None
 
+    def read_metrics(self) -> dict[str, Any]:
+        """The finished run's ``metrics.json``."""
+        return json.loads((self.path / self.METRICS).read_text())
+
     def read_config(self) -> dict[str, Any]:
         return json.loads((self.path / self.CONFIG).read_text())
 
