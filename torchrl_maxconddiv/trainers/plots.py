@@ -61,6 +61,27 @@ def _pyplot():
     return plt
 
 
+def _save(fig, plt, path: str | os.PathLike) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def _grid_image(ax, counts: np.ndarray, grid, top: float):
+    """``counts`` (``grid.bins``, 2-D) as an image over the grid's box."""
+    return ax.imshow(
+        counts.T,
+        origin="lower",
+        extent=(grid.lows[0], grid.highs[0], grid.lows[1], grid.highs[1]),
+        aspect="auto",
+        vmin=0.0,
+        vmax=top,
+        cmap="viridis",
+    )
+
+
 def plot_learning_curves(runs, path: str | os.PathLike) -> Path:
     """Draws ``path`` (PNG) from the CSV logs of one run folder or several.
 
@@ -104,11 +125,7 @@ def plot_learning_curves(runs, path: str | os.PathLike) -> Path:
     if len(runs) > 1 and right.get_legend_handles_labels()[0]:
         right.legend(loc="best", fontsize="small")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, plt, path)
 
 
 def plot_states(
@@ -136,11 +153,7 @@ def plot_states(
         ax.hist(states[:, grid.dims[0]], bins=grid.bins[0])
     ax.set_title(f"{env_name}: {len(states)} evaluation states")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, plt, path)
 
 
 def kde_extent(env_name: str, points: np.ndarray) -> tuple[tuple, tuple]:
@@ -190,19 +203,7 @@ def plot_kde(
     ax.set_ylabel(ylabel)
     ax.set_title(title or f"{env_name}: KDE of {len(states)} states", fontsize=9)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
-
-
-def _save(fig, plt, path: str | os.PathLike) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, plt, path)
 
 
 def plot_method_curves(
@@ -260,15 +261,7 @@ def plot_method_visits(
     fig, axes = plt.subplots(1, n, figsize=(2.6 * n + 0.8, 2.8), squeeze=False)
     xlabel, ylabel = _AXES.get(env_name, ("state[0]", "state[1]"))
     for ax, (method, c) in zip(axes[0], counts.items(), strict=True):
-        image = ax.imshow(
-            c.T,
-            origin="lower",
-            extent=(grid.lows[0], grid.highs[0], grid.lows[1], grid.highs[1]),
-            aspect="auto",
-            vmin=0.0,
-            vmax=top,
-            cmap="viridis",
-        )
+        image = _grid_image(ax, c, grid, top)
         ax.set_title(f"{method}: {int((c > 0).sum())} cells", fontsize=8)
         ax.set_xlabel(xlabel, fontsize=7)
     axes[0][0].set_ylabel(ylabel, fontsize=7)
@@ -307,15 +300,7 @@ def plot_side_by_side(runs: Sequence[RunFolder], path: str | os.PathLike) -> Pat
     fig, axes = plt.subplots(1, n + 1, figsize=(3.2 * (n + 1), 3.2))
     xlabel, ylabel = _AXES.get(env_name, ("state[0]", "state[1]"))
     for ax, (name, c) in zip(axes[:n], counts, strict=True):
-        image = ax.imshow(
-            c.T,
-            origin="lower",
-            extent=(grid.lows[0], grid.highs[0], grid.lows[1], grid.highs[1]),
-            aspect="auto",
-            vmin=0.0,
-            vmax=top,
-            cmap="viridis",
-        )
+        image = _grid_image(ax, c, grid, top)
         if env_name == "mountaincar":
             ax.axvline(MOUNTAINCAR_FLAG, color="red", ls="--", lw=1, label="flag")
             ax.legend(fontsize=7, loc="upper left")
