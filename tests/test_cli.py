@@ -354,12 +354,16 @@ class TestEvaluateAndPlot:
         metrics = json.loads((tiny_run / "metrics.json").read_text())
         header, first, second = (line.split() for line in out[1:4])
         assert header == ["run", "visited_cells", "entropy", "flag_rate"]
-        assert first == second == [
-            tiny_run.name,
-            str(metrics["visited_cells"]),
-            f"{metrics['entropy']:.3g}",
-            f"{metrics['flag_rate']:.3g}",
-        ]
+        assert (
+            first
+            == second
+            == [
+                tiny_run.name,
+                str(metrics["visited_cells"]),
+                f"{metrics['entropy']:.3g}",
+                f"{metrics['flag_rate']:.3g}",
+            ]
+        )
         png = (tmp_path / "side_by_side.png").read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n"
         assert main(["plot", str(tmp_path)]) == 2

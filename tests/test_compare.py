@@ -76,14 +76,20 @@ def test_the_summary_files_agree(two_by_two):
     out, summary, _ = two_by_two
     assert json.loads((out / "summary.json").read_text()) == summary
     with open(out / "summary.csv") as f:
-        rows = list(csv.DictReader(f))
-    row = next(
-        r for r in rows if r["method"] == "random" and r["metric"] == "visited_cells"
-    )
+        rows = {r["method"]: r for r in csv.DictReader(f)}
+    assert set(rows) == {"maxconddiv", "random"}
     stats = summary["per_method"]["random"]["visited_cells"]
-    assert float(row["mean"]) == pytest.approx(stats["mean"])
-    assert float(row["ci95_low"]) == pytest.approx(stats["ci95"][0])
-    assert int(row["n_seeds"]) == 2
+    row = rows["random"]
+    assert float(row["visited_cells_mean"]) == pytest.approx(stats["mean"])
+    assert float(row["visited_cells_ci_low"]) == pytest.approx(stats["ci95"][0])
+    assert float(row["visited_cells_ci_high"]) == pytest.approx(stats["ci95"][1])
+    assert int(row["seeds"]) == 2
+    diff = summary["per_method"]["maxconddiv"]["entropy"]["minus_random"]
+    assert float(rows["maxconddiv"]["entropy_minus_random"]) == pytest.approx(
+        diff["mean"]
+    )
+    # the wall time per frame and the non-finite rewards are summarised too
+    assert "us_per_frame_mean" in row and "reward_nonfinite_count_mean" in row
     text = (out / "summary.md").read_text()
     assert "| maxconddiv |" in text and "Difference of means to `random`" in text
 
@@ -176,6 +182,14 @@ def test_cli_compare(tmp_path, capsys):
     assert "| random |" in capsys.readouterr().out
     assert main([*argv, "--set", "nope=1", "--out", str(tmp_path / "d")]) == 2
     assert "--set" in capsys.readouterr().err
+    # --eval-every: a checkpoint every M frames, each with a policy evaluation
+    sets = [s for s in sets if "checkpoint_every" not in s]
+    every = ["--eval-every", "50", "--set", "checkpoint_eval_steps=30"]
+    assert main([*argv, *sets, *every, "--out", str(tmp_path / "e")]) == 0
+    config = json.loads(
+        (run_folder(tmp_path / "e", "maxconddiv", 0) / "config.json").read_text()
+    )["config"]
+    assert config["checkpoint_every"] == 50 and config["checkpoint_eval_steps"] == 30
 
 
 def test_the_comparison_figures_are_drawn(two_by_two):

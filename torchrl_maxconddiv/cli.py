@@ -233,7 +233,20 @@ def _parser() -> _Parser:
     )
     compare_p.add_argument("--frames", type=_int_at_least(1), default=None, metavar="N")
     compare_p.add_argument(
-        "--eval-steps", type=_int_at_least(1), default=None, metavar="N"
+        "--eval-steps",
+        type=_int_at_least(1),
+        default=None,
+        metavar="N",
+        help="steps of each run's final evaluation (default 10000)",
+    )
+    compare_p.add_argument(
+        "--eval-every",
+        type=_int_at_least(1),
+        default=None,
+        metavar="M",
+        help="the paper's Fig. 5 protocol: a checkpoint every M frames, each "
+        "with a 10,000-step evaluation of the policy (curves.png; "
+        "--set checkpoint_eval_steps=... changes its length)",
     )
     compare_p.add_argument(
         "--set",
@@ -493,6 +506,9 @@ def _compare(args: argparse.Namespace) -> int:
         options["frames"] = args.frames
     if args.eval_steps is not None:
         options["eval_steps"] = args.eval_steps
+    if args.eval_every is not None:
+        options["checkpoint_every"] = args.eval_every
+        options["checkpoint_eval_steps"] = 10_000
     if args.quiet:
         options["progress_every"] = 0
     for pair in args.set:

@@ -10,8 +10,9 @@ the options it has: not the learner's). Calling
 unfinished run resumes from its newest checkpoint that loads, one killed
 before its first checkpoint starts again. Then :func:`summarize` writes
 ``summary.json``, ``summary.csv`` and ``summary.md``: per method and metric,
-the mean over seeds with a percentile bootstrap 95 % interval (seeds
-resampled with replacement), and, when ``"random"`` is among the methods,
+the mean over seeds with a percentile bootstrap 95 % interval (the seeds
+resampled with replacement; one env, so the stratified bootstrap of rliable
+is this plain one), and, when ``"random"`` is among the methods,
 each method's difference of means to it with its interval; and two figures,
 ``curves.png`` (visited cells over training, mean and range over seeds) and
 ``visits.png`` (each method's evaluation states on the env's grid).
@@ -69,7 +70,8 @@ METRICS = (
     "visited_pct",
     "entropy",
     "train_visited_cells",
-    "frames_per_second",
+    "us_per_frame",
+    "reward_nonfinite_count",
 )
 
 
@@ -211,6 +213,8 @@ def summarize(
                 raise FileNotFoundError(f"{folder} is not a finished run.")
             metrics = json.loads(path.read_text())
             row = {"method": method, "seed": seed, "frames": metrics["frames"]}
+            # wall time per frame of training (all sub-envs' frames)
+            metrics["us_per_frame"] = 1e6 / metrics["frames_per_second"]
             row |= {k: metrics.get(k) for k in keys}
             rows.append(row)
         runs += rows
@@ -281,26 +285,23 @@ def _write_text(path: Path, text: str) -> None:
 
 
 def _write_csv(path: str, per_method: Mapping, keys: Sequence[str]) -> None:
+    """One row per method: ``method``, ``seeds``, then ``<metric>_mean``,
+    ``<metric>_ci_low``, ``<metric>_ci_high`` (and ``<metric>_minus_random``
+    with its interval) for every metric."""
     rows = []
     for method, stats in per_method.items():
+        row: dict[str, Any] = {"method": method}
+        row["seeds"] = max((len(s["values"]) for s in stats.values()), default=0)
         for key in keys:
-            if key not in stats:
-                continue
-            s = stats[key]
+            s = stats.get(key, {})
+            row[f"{key}_mean"] = s.get("mean", "")
+            row[f"{key}_ci_low"] = s.get("ci95", ["", ""])[0]
+            row[f"{key}_ci_high"] = s.get("ci95", ["", ""])[1]
             diff = s.get("minus_random", {})
-            rows.append(
-                {
-                    "method": method,
-                    "metric": key,
-                    "mean": s["mean"],
-                    "ci95_low": s["ci95"][0],
-                    "ci95_high": s["ci95"][1],
-                    "n_seeds": len(s["values"]),
-                    "minus_random": diff.get("mean", ""),
-                    "minus_random_ci95_low": diff.get("ci95", ["", ""])[0],
-                    "minus_random_ci95_high": diff.get("ci95", ["", ""])[1],
-                }
-            )
+            row[f"{key}_minus_random"] = diff.get("mean", "")
+            row[f"{key}_minus_random_ci_low"] = diff.get("ci95", ["", ""])[0]
+            row[f"{key}_minus_random_ci_high"] = diff.get("ci95", ["", ""])[1]
+        rows.append(row)
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
