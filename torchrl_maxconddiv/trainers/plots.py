@@ -258,15 +258,23 @@ def plot_method_visits(
     top = max(float(c.max()) for c in counts.values()) or 1.0
     plt = _pyplot()
     n = len(counts)
-    fig, axes = plt.subplots(1, n, figsize=(2.6 * n + 0.8, 2.8), squeeze=False)
+    cols = min(n, 5)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(2.6 * cols + 1.0, 2.6 * rows), squeeze=False
+    )
     xlabel, ylabel = _AXES.get(env_name, ("state[0]", "state[1]"))
-    for ax, (method, c) in zip(axes[0], counts.items(), strict=True):
+    for k, (method, c) in enumerate(counts.items()):
+        ax = axes[k // cols][k % cols]
         image = _grid_image(ax, c, grid, top)
         ax.set_title(f"{method}: {int((c > 0).sum())} cells", fontsize=8)
         ax.set_xlabel(xlabel, fontsize=7)
-    axes[0][0].set_ylabel(ylabel, fontsize=7)
-    fig.subplots_adjust(bottom=0.2, top=0.88, left=0.08)
-    fig.colorbar(image, ax=axes[0].tolist(), label="log(1 + visits)")
+        if k % cols == 0:
+            ax.set_ylabel(ylabel, fontsize=7)
+    for k in range(n, rows * cols):
+        axes[k // cols][k % cols].axis("off")
+    fig.subplots_adjust(bottom=0.12, top=0.9, left=0.08, hspace=0.45)
+    fig.colorbar(image, ax=axes.ravel().tolist(), label="log(1 + visits)")
     return _save(fig, plt, path)
 
 
