@@ -5,20 +5,24 @@
 # Two halves run side by side (one core each), then one more call of the whole
 # comparison reads every finished run and writes the summary. Rerun it to
 # continue an interrupted sweep: finished runs are read, unfinished ones resume.
+# FIRST="..." SECOND="..." choose the two halves' methods (the summary covers
+# both).
 #   bash scripts/compare_maze.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=results/compare/maze
 common=(--env maze --seeds 0 1 2 --frames 50000 --eval-steps 50000
         --set progress_every=0 --out "$out")
+first=(${FIRST:-maxconddiv random maxjdiv kl cmmd})
+second=(${SECOND:-re3 rise icm rnd})
 python -m torchrl_maxconddiv.cli compare "${common[@]}" \
-  --methods maxconddiv random maxjdiv kl cmmd > "$out.first.log" 2>&1 &
-first=$!
+  --methods "${first[@]}" > "$out.first.log" 2>&1 &
+pid=$!
 python -m torchrl_maxconddiv.cli compare "${common[@]}" \
-  --methods re3 rise icm rnd > "$out.second.log" 2>&1
-wait "$first"
+  --methods "${second[@]}" > "$out.second.log" 2>&1
+wait "$pid"
 python -m torchrl_maxconddiv.cli compare "${common[@]}" \
-  --methods maxconddiv random maxjdiv kl cmmd re3 rise icm rnd
+  --methods "${first[@]}" "${second[@]}"
 # keep only each run's final policy (none for random), for `maxconddiv evaluate`
 find "$out/runs" -name 'frames_*.pt' -delete
 for run in "$out"/runs/*/checkpoints; do
