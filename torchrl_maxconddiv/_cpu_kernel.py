@@ -872,6 +872,13 @@ def trajectory_step_serial(
 WORK_PER_THREAD = 200_000
 
 
+#: The serial twin of each parallel entry.
+_SERIAL_TWIN = {
+    "step_and_end": "step_and_end_serial",
+    "trajectory_step": "trajectory_step_serial",
+}
+
+
 def max_threads() -> int:
     """Threads numba may use (``NUMBA_NUM_THREADS``, the cores by default)."""
     return numba.config.NUMBA_NUM_THREADS
@@ -975,7 +982,7 @@ class KernelStepper:
         inputs = (z.contiguous().numpy(), active, self._no_ends)
         # (finiteness is the caller's to check, as for the torch step)
         self._launch(
-            "step",
+            "step_and_end",
             inputs,
             x_dim,
             sigma,
@@ -1038,7 +1045,10 @@ class KernelStepper:
         reward = np.empty(n_envs)
         x_dim = s_t.shape[1] + a_t.shape[1]
         inputs = (z, self._active, self._ends)
-        if not self._launch("step", inputs, x_dim, sigma, sigma_y, rtol, reward):
+        launched = self._launch(
+            "step_and_end", inputs, x_dim, sigma, sigma_y, rtol, reward
+        )
+        if not launched:
             raise _nonfinite_reward()
         return reward
 
@@ -1075,7 +1085,11 @@ class KernelStepper:
         done_t = done.to(device="cpu", dtype=torch.bool).T.contiguous().numpy()
         reward = np.empty(zt.shape[:2])
         inputs = (zt, done_t)
-        if not self._launch("trajectory", inputs, x_dim, sigma, sigma_y, rtol, reward):
+        steps = zt.shape[0]
+        launched = self._launch(
+            "trajectory_step", inputs, x_dim, sigma, sigma_y, rtol, reward, steps
+        )
+        if not launched:
             raise _nonfinite_reward()
         return np.ascontiguousarray(reward.T)
 
@@ -1091,15 +1105,17 @@ class KernelStepper:
             set_threads(threads)
         return max(threads, 1)
 
-    def _launch(self, kernel, inputs, x_dim, sigma, sigma_y, rtol, reward) -> bool:
-        """``kernel(state arrays, *inputs, scalars, reward, refreshed, threads)``:
+    def _launch(
+        self, name, inputs, x_dim, sigma, sigma_y, rtol, reward, steps=1
+    ) -> bool:
+        """``entry(state arrays, *inputs, scalars, reward, refreshed, threads)``:
         the argument order of the kernels (the state arrays as one tuple).
-        ``kernel`` is ``"step"`` or ``"trajectory"``; one thread takes the
-        serial twin, which starts no numba threads."""
-        steps = inputs[0].shape[0] if kernel == "trajectory" else 1
+        ``name`` is the parallel entry's (``"step_and_end"`` or
+        ``"trajectory_step"``); one thread takes its serial twin, which starts
+        no numba threads. (Looked up in the module at each call, so that a
+        patched entry is the one called.)"""
         threads = self._threads(steps)
-        name = {"step": "step_and_end", "trajectory": "trajectory_step"}[kernel]
-        entry = globals()[name if threads > 1 else name + "_serial"]
+        entry = globals()[name if threads > 1 else _SERIAL_TWIN[name]]
         return entry(
             self._arrays,
             *inputs,

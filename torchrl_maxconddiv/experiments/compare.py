@@ -155,12 +155,21 @@ def compare(
     return summarize(out, env=env, methods=methods, seeds=seeds, options=options)
 
 
+def _resampled_means(
+    values: np.ndarray, rng: np.random.Generator, samples: int
+) -> np.ndarray:
+    """``samples`` means of ``values`` resampled with replacement."""
+    draws = rng.integers(0, values.size, size=(samples, values.size))
+    return values[draws].mean(axis=1)
+
+
+def _interval(means: np.ndarray) -> tuple[float, float]:
+    low, high = np.percentile(means, [2.5, 97.5])
+    return float(low), float(high)
+
+
 def bootstrap_interval(
-    values: Sequence[float],
-    *,
-    statistic: Callable[[np.ndarray], np.ndarray] | None = None,
-    samples: int = 10_000,
-    seed: int = 0,
+    values: Sequence[float], *, samples: int = 10_000, seed: int = 0
 ) -> tuple[float, float]:
     """The percentile bootstrap 95 % interval of the mean of ``values``.
 
@@ -171,10 +180,7 @@ def bootstrap_interval(
     if values.ndim != 1 or values.size == 0:
         raise ValueError(f"values must be a non-empty 1-d sequence, got {values!r}.")
     rng = np.random.default_rng(seed)
-    draws = values[rng.integers(0, values.size, size=(samples, values.size))]
-    means = draws.mean(axis=1) if statistic is None else statistic(draws)
-    low, high = np.percentile(means, [2.5, 97.5])
-    return float(low), float(high)
+    return _interval(_resampled_means(values, rng, samples))
 
 
 def _difference_interval(
@@ -183,10 +189,8 @@ def _difference_interval(
     """Bootstrap 95 % interval of ``mean(values) - mean(baseline)``, each
     resampled on its own (the runs of two methods are not paired)."""
     rng = np.random.default_rng(1)
-    a = values[rng.integers(0, values.size, size=(samples, values.size))].mean(1)
-    b = baseline[rng.integers(0, baseline.size, size=(samples, baseline.size))]
-    low, high = np.percentile(a - b.mean(1), [2.5, 97.5])
-    return float(low), float(high)
+    a = _resampled_means(values, rng, samples)
+    return _interval(a - _resampled_means(baseline, rng, samples))
 
 
 def summarize(
@@ -207,11 +211,10 @@ def summarize(
     for method in methods:
         rows = []
         for seed in seeds:
-            folder = run_folder(out, method, seed)
-            path = folder / RunFolder.METRICS
-            if not path.is_file():
-                raise FileNotFoundError(f"{folder} is not a finished run.")
-            metrics = json.loads(path.read_text())
+            run = RunFolder(run_folder(out, method, seed))
+            if not run.is_finished():
+                raise FileNotFoundError(f"{run.path} is not a finished run.")
+            metrics = run.read_metrics()
             row = {"method": method, "seed": seed, "frames": metrics["frames"]}
             # wall time per frame of training (all sub-envs' frames)
             metrics["us_per_frame"] = 1e6 / metrics["frames_per_second"]
