@@ -28,7 +28,12 @@ from typing import Any
 import torch
 
 from torchrl_maxconddiv.envs import env_facts
-from torchrl_maxconddiv.trainers.config import METHODS, ConfigError, RunConfig
+from torchrl_maxconddiv.trainers.config import (
+    METHODS,
+    MIXTURE_METHODS,
+    ConfigError,
+    RunConfig,
+)
 from torchrl_maxconddiv.trainers.dqn import (
     DQNConfig,
     build_dqn,
@@ -37,6 +42,7 @@ from torchrl_maxconddiv.trainers.dqn import (
 )
 from torchrl_maxconddiv.trainers.evaluate import evaluate_policy
 from torchrl_maxconddiv.trainers.loop import Algorithm, train_loop
+from torchrl_maxconddiv.trainers.mixture import MixturePolicy
 from torchrl_maxconddiv.trainers.ppo import (
     PPOConfig,
     build_ppo,
@@ -54,6 +60,7 @@ from torchrl_maxconddiv.trainers.train_env import make_eval_env
 __all__ = [
     "ALGORITHMS",
     "METHODS",
+    "MIXTURE_METHODS",
     "Algorithm",
     "ConfigError",
     "DQNConfig",
@@ -170,13 +177,21 @@ def load_policy(
     if state is None:
         state = torch.load(path, weights_only=False)
     env = make_eval_env(config, config.seed)
-    if config.algorithm == "dqn":
-        policy = make_dqn_policy(config, env)[2]
+    if config.method in MIXTURE_METHODS:
+        policy = MixturePolicy(
+            env.action_spec_unbatched, lambda: _make_policy(config, env)
+        )
     else:
-        policy = make_ppo_modules(config, env)[0]
+        policy = _make_policy(config, env)
     env.close()
     policy.load_state_dict(state["policy"])
     return config, policy
+
+
+def _make_policy(config: RunConfig, env) -> Any:
+    if config.algorithm == "dqn":
+        return make_dqn_policy(config, env)[2]
+    return make_ppo_modules(config, env)[0]
 
 
 def evaluate_run(

@@ -21,6 +21,7 @@ from torchrl_maxconddiv.envs import ENV_NAMES, env_facts, paper_ccsd
 __all__ = [
     "LOGGERS",
     "METHODS",
+    "MIXTURE_METHODS",
     "ConfigError",
     "RunConfig",
     "batch_frames",
@@ -28,6 +29,7 @@ __all__ = [
     "check_choice",
     "check_config",
     "check_int",
+    "check_mixture_budget",
     "check_number",
     "check_positive",
 ]
@@ -43,8 +45,13 @@ METHODS = (
     "rise",
     "icm",
     "rnd",
+    "msee",
+    "maxrenyi",
     "random",
 )
+#: The methods trained as a growing mixture of policies
+#: (:mod:`~torchrl_maxconddiv.trainers.mixture`).
+MIXTURE_METHODS = ("msee", "maxrenyi")
 
 
 class ConfigError(ValueError):
@@ -138,9 +145,8 @@ class RunConfig:
     #: sub-env ``i``'s (``torchrl._utils.seed_generator``, not ``seed + i``);
     #: the evaluation env gets ``seed + 10_000``.
     seed: int = 0
-    #: The intrinsic reward trained on (``--method``): ``"maxconddiv"``,
-    #: ``"maxjdiv"``, ``"re3"``, ``"rise"``, ``"icm"``, ``"rnd"`` (see
-    #: ``docs/training.md``); ``RandomConfig``'s is ``"random"``.
+    #: The intrinsic reward trained on (``--method``), one of :data:`METHODS`
+    #: (see ``docs/training.md``); ``RandomConfig``'s is ``"random"``.
     method: str = "maxconddiv"
     #: Half window of the window divergence (maxconddiv, maxjdiv, kl, cmmd);
     #: ``None``: the paper's Table 2 value.
@@ -170,6 +176,20 @@ class RunConfig:
     icm_beta: float = 0.2
     #: rnd: the share of each batch ``RNDLoss`` trains on, in ``(0, 1]``.
     rnd_update_fraction: float = 0.25
+    #: msee, maxrenyi: policies in the mixture, the first of them the uniform
+    #: random policy (so ``mixture_policies - 1`` are trained, one after the
+    #: other, on equal shares of the budget).
+    mixture_policies: int = 5
+    #: msee, maxrenyi: steps of the mixture's rollout that estimates its density
+    #: before each trained policy; counted in ``frames``.
+    density_steps: int = 1_000
+    #: msee, maxrenyi: the density's smoothing ``eps`` in the reward; ``None``:
+    #: Hazan et al.'s ``1 / sqrt(cells)``.
+    density_eps: float | None = None
+    #: maxrenyi: the Rényi order ``alpha`` (``> 0``, ``!= 1``).
+    renyi_alpha: float = 0.5
+    #: maxrenyi: cells per dimension of a box action (continuous envs).
+    renyi_action_bins: int = 2
     #: The paper's observation noise: states (and continuous actions) rounded to
     #: two decimals, before the intrinsic reward sees them.
     rounding: bool = True
@@ -251,6 +271,14 @@ def check_config(config: RunConfig) -> None:
     check_positive("rise_alpha", config.rise_alpha)
     if config.rise_alpha == 1:
         raise ConfigError("rise_alpha", "must be != 1 (Rényi order), got 1.")
+    check_int("mixture_policies", config.mixture_policies, 2)
+    check_int("density_steps", config.density_steps, 1)
+    if config.density_eps is not None:
+        check_positive("density_eps", config.density_eps)
+    check_positive("renyi_alpha", config.renyi_alpha)
+    if config.renyi_alpha == 1:
+        raise ConfigError("renyi_alpha", "must be != 1 (Rényi order), got 1.")
+    check_int("renyi_action_bins", config.renyi_action_bins, 1)
     check_int("reward_hidden", config.reward_hidden, 1)
     check_int("reward_features", config.reward_features, 1)
     check_positive("reward_lr", config.reward_lr)
@@ -273,6 +301,22 @@ def check_config(config: RunConfig) -> None:
         raise ConfigError("logger", "tensorboard is not installed.")
     if config.logger == "wandb" and not _installed("wandb"):
         raise ConfigError("logger", "wandb is not installed.")
+
+
+def check_mixture_budget(config: RunConfig, frames_per_batch: int) -> None:
+    """A mixture method's budget must leave each trained policy one batch."""
+    if config.method not in MIXTURE_METHODS:
+        return
+    trained = config.mixture_policies - 1
+    needed = trained * (config.density_steps + frames_per_batch)
+    if config.frames < needed:
+        raise ConfigError(
+            "frames",
+            f"{config.method} with mixture_policies={config.mixture_policies} "
+            f"needs at least {trained} x (density_steps={config.density_steps} + "
+            f"one batch of {frames_per_batch}) = {needed} frames, got "
+            f"{config.frames}.",
+        )
 
 
 def check_trainer_env(config: RunConfig, trainer: str) -> None:

@@ -39,17 +39,20 @@ from torchrl.objectives import DQNLoss, SoftUpdate
 from torchrl_maxconddiv.envs import env_facts
 from torchrl_maxconddiv.envs.maze import MAZE_SIZE
 from torchrl_maxconddiv.trainers.config import (
+    MIXTURE_METHODS,
     ConfigError,
     RunConfig,
     batch_frames,
     check_choice,
     check_config,
     check_int,
+    check_mixture_budget,
     check_number,
     check_positive,
     check_trainer_env,
 )
 from torchrl_maxconddiv.trainers.loop import Algorithm, train_loop
+from torchrl_maxconddiv.trainers.mixture import build_mixture
 from torchrl_maxconddiv.trainers.train_env import policy_in_key
 
 __all__ = [
@@ -159,6 +162,7 @@ def check_dqn_config(config: DQNConfig) -> None:
     check_choice("loss_function", config.loss_function, ("smooth_l1", "l2"))
     check_positive("max_grad_norm", config.max_grad_norm)
     check_choice("update_path", config.update_path, ("fast", "reference"))
+    check_mixture_budget(config, batch_frames(config.frames_per_batch, config))
 
 
 def train_dqn(
@@ -240,7 +244,15 @@ class CellOneHot(nn.Module):
 
 
 def build_dqn(config: DQNConfig, env: EnvBase) -> Algorithm:
-    """DQN's part of the loop: modules, replay buffer, and the update on a batch."""
+    """DQN's part of the loop; for ``msee`` and ``maxrenyi`` a mixture of
+    DQNs (:func:`~torchrl_maxconddiv.trainers.mixture.build_mixture`)."""
+    if config.method in MIXTURE_METHODS:
+        return build_mixture(config, env, _build_one_dqn)
+    return _build_one_dqn(config, env)
+
+
+def _build_one_dqn(config: DQNConfig, env: EnvBase) -> Algorithm:
+    """One DQN: modules, replay buffer, and the update on a batch."""
     frames_per_batch = batch_frames(config.frames_per_batch, config)
     action_spec = env.action_spec_unbatched
 

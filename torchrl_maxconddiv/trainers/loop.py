@@ -76,6 +76,12 @@ class Algorithm:
             ``load_state_dict`` (networks, loss, optimiser, replay buffer).
         collector_kwargs (dict): more options of
             :class:`~torchrl.collectors.Collector` (``init_random_frames``).
+        frames (int, optional): the frames the collector collects; ``None``:
+            ``config.frames``. Fewer when the algorithm steps envs of its own
+            (the mixture methods' density rollouts), which ``counts`` reports.
+        eval_policy: the policy evaluated and saved, when not ``policy``
+            (the mixture methods' whole mixture).
+        counts: ``() -> dict``: more entries of ``metrics.json``.
     """
 
     policy: Callable | None
@@ -83,6 +89,9 @@ class Algorithm:
     update: Callable[[TensorDictBase, int], Mapping[str, float]] | None = None
     state: dict[str, Any] = field(default_factory=dict)
     collector_kwargs: dict[str, Any] = field(default_factory=dict)
+    frames: int | None = None
+    eval_policy: Callable | None = None
+    counts: Callable[[], Mapping[str, int]] | None = None
 
 
 def train_loop(
@@ -142,11 +151,13 @@ def _loop(config, run, build, checkpoint, stop_after_batches):
     # The algorithm's modules, then the collector that runs its policy.
     algorithm = build(config, env)
     policy = algorithm.policy
+    eval_policy = policy if algorithm.eval_policy is None else algorithm.eval_policy
+    total_frames = config.frames if algorithm.frames is None else algorithm.frames
     collector = Collector(
         env,
         random_policy(env) if policy is None else policy,
         frames_per_batch=algorithm.frames_per_batch,
-        total_frames=config.frames,
+        total_frames=total_frames,
         auto_register_policy_transforms=False,
         **algorithm.collector_kwargs,
     )
@@ -177,7 +188,7 @@ def _loop(config, run, build, checkpoint, stop_after_batches):
         )
         run.save_checkpoint(state, frames)
 
-    progress = Progress(config.frames, frames, config.progress_every)
+    progress = Progress(total_frames, frames, config.progress_every)
     start = time.perf_counter()
     stopped, batches_this_call = False, 0
     for batch in collector:
@@ -194,26 +205,29 @@ def _loop(config, run, build, checkpoint, stop_after_batches):
         metrics = stats.log_batch(logger, batch, frames, extra)
         progress.update(frames, metrics)
 
-        if checkpoint_due(frames, batch.numel(), config):
-            checkpoint_eval(config, policy, logger, frames)
+        if checkpoint_due(frames, batch.numel(), config, total_frames):
+            checkpoint_eval(config, eval_policy, logger, frames)
             save_checkpoint(frames)
         if stop_after_batches is not None and batches_this_call >= stop_after_batches:
-            stopped = frames < config.frames
+            stopped = frames < total_frames
             break
     progress.close()
     train_seconds += time.perf_counter() - start
     collector.shutdown()
     if stopped:
         return None
+    counts = dict(reward.run_counts())
+    if algorithm.counts is not None:
+        counts.update(algorithm.counts())
     return finish_run(
         config,
         run,
-        policy,
-        frames=frames,
+        eval_policy,
+        frames=frames + counts.get("density_frames", 0),
         train_seconds=train_seconds,
         stats=stats,
         logger=logger,
-        reward_counts=reward.run_counts(),
+        reward_counts=counts,
     )
 
 
@@ -266,11 +280,15 @@ def training_state(
     }
 
 
-def checkpoint_due(frames: int, batch_frames: int, config: RunConfig) -> bool:
+def checkpoint_due(
+    frames: int, batch_frames: int, config: RunConfig, total: int | None = None
+) -> bool:
     """Whether the batch that brought the count to ``frames`` ends on a checkpoint.
 
     True at the first batch boundary at or after every multiple of
-    ``config.checkpoint_every``, and at the end of training.
+    ``config.checkpoint_every``, and at the end of training (``total``
+    collected frames; default ``config.frames``).
     """
     every = config.checkpoint_every
-    return frames >= config.frames or frames // every > (frames - batch_frames) // every
+    total = config.frames if total is None else total
+    return frames >= total or frames // every > (frames - batch_frames) // every

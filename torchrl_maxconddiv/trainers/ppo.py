@@ -40,17 +40,20 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from torchrl_maxconddiv.trainers.config import (
+    MIXTURE_METHODS,
     ConfigError,
     RunConfig,
     check_bool,
     check_choice,
     check_config,
     check_int,
+    check_mixture_budget,
     check_number,
     check_positive,
     check_trainer_env,
 )
 from torchrl_maxconddiv.trainers.loop import Algorithm, train_loop
+from torchrl_maxconddiv.trainers.mixture import build_mixture
 from torchrl_maxconddiv.trainers.train_env import policy_in_key
 
 __all__ = [
@@ -151,6 +154,7 @@ def check_ppo_config(config: PPOConfig) -> None:
     check_int("num_layers", config.num_layers, 1)
     check_choice("update_path", config.update_path, ("fast", "reference"))
     check_bool("compile", config.compile)
+    check_mixture_budget(config, config.frames_per_batch)
 
 
 def train_ppo(
@@ -207,7 +211,15 @@ def make_ppo_modules(
 
 
 def build_ppo(config: PPOConfig, env: EnvBase) -> Algorithm:
-    """PPO's part of the loop: actor, critic, GAE, the loss, the update on a batch."""
+    """PPO's part of the loop; for ``msee`` and ``maxrenyi`` a mixture of
+    PPOs (:func:`~torchrl_maxconddiv.trainers.mixture.build_mixture`)."""
+    if config.method in MIXTURE_METHODS:
+        return build_mixture(config, env, _build_one_ppo)
+    return _build_one_ppo(config, env)
+
+
+def _build_one_ppo(config: PPOConfig, env: EnvBase) -> Algorithm:
+    """One PPO: actor, critic, GAE, the loss, the update on a batch."""
     # The actor: a TanhNormal in the action box; the critic: a state value.
     policy, value = make_ppo_modules(config, env)
 

@@ -30,6 +30,7 @@ from torch import nn
 from torchrl.envs import EnvBase, Transform
 from torchrl.objectives import LossModule
 
+from torchrl_maxconddiv.cell_rewards import CellRewardTransform
 from torchrl_maxconddiv.envs import env_facts
 from torchrl_maxconddiv.icm import ICMLoss, ICMModule, ICMTransform
 from torchrl_maxconddiv.knn_rewards import RE3Transform, RISETransform
@@ -149,6 +150,31 @@ def _rise(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
     return IntrinsicReward(transform)
 
 
+def _cell_table(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
+    """msee, maxrenyi: the mixture driver writes the table (zeros to start)."""
+    grid = env_facts(config.env).grid
+    spec = probe.action_spec
+    if config.method == "msee":
+        return IntrinsicReward(
+            CellRewardTransform(grid, torch.zeros(grid.n_cells), replace_reward=True)
+        )
+    if env_facts(config.env).discrete:
+        low = high = None
+        n_actions = spec.shape[-1]
+    else:
+        low, high = spec.space.low, spec.space.high
+        n_actions = config.renyi_action_bins ** spec.shape[-1]
+    transform = CellRewardTransform(
+        grid,
+        torch.zeros(grid.n_cells, n_actions),
+        action_low=low,
+        action_high=high,
+        action_bins=config.renyi_action_bins,
+        replace_reward=True,
+    )
+    return IntrinsicReward(transform)
+
+
 def _adam(loss: nn.Module, config: RunConfig) -> torch.optim.Adam:
     return torch.optim.Adam(loss.parameters(), lr=config.reward_lr)
 
@@ -190,6 +216,8 @@ REWARDS: dict[str, Callable[[RunConfig, EnvBase], IntrinsicReward]] = {
     "rise": _rise,
     "icm": _icm,
     "rnd": _rnd,
+    "msee": _cell_table,
+    "maxrenyi": _cell_table,
     "random": _maxconddiv,
 }
 
