@@ -59,12 +59,15 @@ def _brute_force_scores(states, moves, candidates, divergence, window, split):
         if n < 2:
             scores.append(0.0)
             continue
-        n_former = n // 2 if split == "halves" else n - 1
         x = torch.stack([xy[0] for xy in last])
         y = torch.stack([xy[1] for xy in last])
-        value = divergence(
-            x[:n_former], y[:n_former], x[n_former:], y[n_former:], sigma=1.0
-        )
+        if split == "halves":
+            xf, yf, xc, yc = x[: n // 2], y[: n // 2], x[n // 2 :], y[n // 2 :]
+        elif split == "overlap":  # the earlier ones against all of them
+            xf, yf, xc, yc = x[:-1], y[:-1], x, y
+        else:  # "newest" / "last": the earlier ones against the candidate
+            xf, yf, xc, yc = x[:-1], y[:-1], x[-1:], y[-1:]
+        value = divergence(xf, yf, xc, yc, sigma=1.0)
         scores.append(value.item())
     return torch.tensor(scores, dtype=F64)
 

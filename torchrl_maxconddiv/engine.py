@@ -30,7 +30,13 @@ from torch import Tensor
 
 from torchrl_maxconddiv import incremental as inc
 from torchrl_maxconddiv._cpu_kernel import KernelStepper, kernel_applies
-from torchrl_maxconddiv.window import ring_push, ring_view, window_divergence
+from torchrl_maxconddiv.window import (
+    Split,
+    check_split,
+    ring_push,
+    ring_view,
+    window_divergence,
+)
 
 __all__ = [
     "CompiledEngine",
@@ -223,19 +229,31 @@ class ExactEngine(Engine):
     """The ring-buffer window and the divergence recomputed on each window.
 
     O(tau^2 d) per env and step; the only engine for divergences other than
-    the conditional CS divergence.
+    the conditional CS divergence, and for splits other than ``"halves"``.
 
     Args:
         state, tau, sigma, sigma_y: see :class:`Engine`.
         divergence (Callable): ``divergence(x_f, y_f, x_c, y_c)`` of the former
-            and current halves, batched over leading dims.
+            and current parts, batched over leading dims.
+        split (str): how each window is cut into former and current
+            (:func:`~torchrl_maxconddiv.window.split_bounds`). Defaults to
+            ``"halves"``.
     """
 
     entries = EXACT_ENTRIES
 
-    def __init__(self, state, tau, sigma, sigma_y, divergence: Callable) -> None:
+    def __init__(
+        self,
+        state,
+        tau,
+        sigma,
+        sigma_y,
+        divergence: Callable,
+        split: Split = "halves",
+    ) -> None:
         super().__init__(state, tau, sigma, sigma_y)
         self.divergence = divergence
+        self.split = check_split(split)
 
     def _advance(self, z, x_dim, mask):
         window, anchor, start, length = (self.state.get(k) for k in EXACT_ENTRIES)
@@ -243,7 +261,9 @@ class ExactEngine(Engine):
         window, lengths = ring_view(window, anchor, start, length)
         if mask is not None:
             lengths = torch.where(mask, lengths, torch.zeros_like(lengths))
-        return window_divergence(window, lengths, x_dim, self.divergence)
+        return window_divergence(
+            window, lengths, x_dim, self.divergence, split=self.split
+        )
 
 
 def choose_engine(
@@ -254,19 +274,31 @@ def choose_engine(
     *,
     exact: Callable | None = None,
     compile: bool = False,
+    split: Split = "halves",
 ) -> Engine:
     """The engine for ``state`` (flat ``[N]``): :class:`ExactEngine` on
-    ``exact`` (the divergence) if given, else :class:`CompiledEngine` with
-    ``compile``, else :class:`KernelEngine` where the kernel applies (float64
-    on CPU), else :class:`TorchEngine`."""
+    ``exact`` (the divergence) if given, cutting windows by ``split``, else
+    :class:`CompiledEngine` with ``compile``, else :class:`KernelEngine` where
+    the kernel applies (float64 on CPU), else :class:`TorchEngine`. The
+    incremental engines cut windows into halves: another ``split`` needs
+    ``exact``."""
+    _check_engine_split(split, exact)
     if exact is not None:
-        return ExactEngine(state, tau, sigma, sigma_y, exact)
+        return ExactEngine(state, tau, sigma, sigma_y, exact, split)
     if compile:
         return CompiledEngine(state, tau, sigma, sigma_y)
     sliding = inc.SlidingState(*(state.get(name) for name in INCREMENTAL_ENTRIES))
     if kernel_applies(sliding):
         return KernelEngine(state, tau, sigma, sigma_y)
     return TorchEngine(state, tau, sigma, sigma_y)
+
+
+def _check_engine_split(split: object, exact: Callable | None) -> None:
+    if check_split(split) != "halves" and exact is None:
+        raise ValueError(
+            f"split={split!r} needs the exact engine: the incremental ones "
+            "update the row sums of halves (split='halves') only."
+        )
 
 
 class Windows:
@@ -291,6 +323,9 @@ class Windows:
         exact (Callable, optional): the divergence of the exact engine;
             ``None`` (the default) for the incremental ones.
         compile (bool): use :class:`CompiledEngine`. Defaults to ``False``.
+        split (str): how the exact engine cuts each window into former and
+            current (:func:`~torchrl_maxconddiv.window.split_bounds`);
+            anything but ``"halves"`` (the default) needs ``exact``.
 
     Examples:
         >>> windows = Windows(2, 1.0, 1.0)  # tau = 2
@@ -304,6 +339,9 @@ class Windows:
         [1, 0, 1]
     """
 
+    #: (a class default too: a Windows pickled before splits existed loads)
+    split: str = "halves"
+
     def __init__(
         self,
         tau: int,
@@ -312,9 +350,11 @@ class Windows:
         *,
         exact: Callable | None = None,
         compile: bool = False,
+        split: Split = "halves",
     ) -> None:
+        _check_engine_split(split, exact)
         self.tau, self.sigma, self.sigma_y = tau, sigma, sigma_y
-        self.exact, self.compile = exact, compile
+        self.exact, self.compile, self.split = exact, compile, split
         self.state: TensorDict | None = None
         self.engine: Engine | None = None
 
@@ -351,6 +391,7 @@ class Windows:
             self.sigma_y,
             exact=self.exact,
             compile=self.compile,
+            split=self.split,
         )
         self._shape = (batch_shape, dim)
         return self.engine
@@ -372,7 +413,12 @@ class Windows:
     def copy(self) -> Windows:
         """A copy with its own state (the engine is chosen again)."""
         other = Windows(
-            self.tau, self.sigma, self.sigma_y, exact=self.exact, compile=self.compile
+            self.tau,
+            self.sigma,
+            self.sigma_y,
+            exact=self.exact,
+            compile=self.compile,
+            split=self.split,
         )
         other.state = None if self.state is None else self.state.clone()
         return other

@@ -30,6 +30,7 @@ from torchrl_maxconddiv.engine import Windows
 from torchrl_maxconddiv.estimators import cmmd, conditional_kl
 from torchrl_maxconddiv.functional import ccsd, joint_csd
 from torchrl_maxconddiv.intrinsic import IntrinsicRewardTransform, all_finite
+from torchrl_maxconddiv.window import Split, check_split
 
 __all__ = ["MaxCondDivPostProc", "MaxCondDivTransform", "RoundTransform"]
 
@@ -107,6 +108,8 @@ class _WindowRewardTransform(IntrinsicRewardTransform):
     arguments, the transitions read from a tensordict, the state's saving."""
 
     _name = "MaxCondDivTransform"
+    #: the former/current split (a class default too, for older pickles)
+    split: str = "halves"
 
     def __init__(
         self,
@@ -114,6 +117,7 @@ class _WindowRewardTransform(IntrinsicRewardTransform):
         sigma: float,
         sigma_y: float | None,
         divergence: str,
+        split: str = "halves",
         **contract,
     ) -> None:
         if isinstance(tau, bool) or not isinstance(tau, int) or tau < 1:
@@ -124,11 +128,13 @@ class _WindowRewardTransform(IntrinsicRewardTransform):
             raise ValueError(
                 f"divergence must be one of {sorted(_DIVERGENCES)}, got {divergence!r}."
             )
+        check_split(split)
         super().__init__(**contract)
         self.tau = tau
         self.sigma = sigma
         self.sigma_y = sigma_y
         self.divergence = divergence
+        self.split = split
 
     # ---------------------------------------------------------------- inputs
     def _parts(self, tensordict, next_tensordict) -> tuple[Tensor, Tensor, Tensor]:
@@ -215,7 +221,7 @@ class _WindowRewardTransform(IntrinsicRewardTransform):
             f"{type(self).__name__}(tau={self.tau}, sigma={self.sigma}, "
             f"sigma_y={self.sigma_y}, observation_keys={self.observation_keys}, "
             f"action_key={self.action_key!r}, out_key={self.out_key!r}, "
-            f"divergence={self.divergence!r})"
+            f"divergence={self.divergence!r}, split={self.split!r})"
         )
 
 
@@ -227,9 +233,10 @@ class MaxCondDivTransform(_WindowRewardTransform):
 
     1. appends the new transition (dropping the oldest one beyond ``2 * tau``);
     2. writes to ``("next", out_key)`` the divergence between the window's
-       *former* part (its oldest :math:`\lfloor n/2 \rfloor` transitions) and
-       its *current* part (the rest), or 0 while the window holds fewer than
-       two transitions; with the default ``divergence`` this is
+       *former* part and its *current* part (``split``: by default its oldest
+       :math:`\lfloor n/2 \rfloor` transitions and the rest), or 0 while the
+       window holds fewer than two transitions; with the default
+       ``divergence`` this is
        :func:`~torchrl_maxconddiv.ccsd` with :math:`x = (s_t, a_t)` and
        :math:`y = s_{t+1}` (natural log, Gaussian kernels of width ``sigma``):
 
@@ -301,12 +308,23 @@ class MaxCondDivTransform(_WindowRewardTransform):
             0 on windows too small for the ``k``-th neighbour) or ``"cmmd"``
             (:func:`~torchrl_maxconddiv.estimators.cmmd`). Defaults to
             ``"conditional"``.
+        split (str, optional): how a window of ``n`` transitions is cut
+            (:func:`~torchrl_maxconddiv.window.split_bounds`):
+            ``"halves"``: former = the oldest :math:`\lfloor n/2 \rfloor`,
+            current = the rest (Proposition 2); ``"overlap"``: former = the
+            oldest ``n - 1``, current = all ``n`` (the paper's Fig. 1 caption,
+            "consistent with Storck et al."); ``"newest"``: former = the oldest
+            ``n - 1``, current = the newest transition alone. The k-NN
+            ``divergence="kl"`` needs ``"halves"`` (its neighbour distances
+            are 0 between overlapping parts, and a one-sample current part has
+            no neighbour). Defaults to ``"halves"``.
         method (str, optional): ``"incremental"``: O(tau d) per env and step by
             updating kernel row sums (:mod:`torchrl_maxconddiv.incremental`),
             equal to the exact estimator up to rounding, conditional divergence
-            only; ``"exact"``: recompute the divergence on every window,
-            O(tau^2 d). Defaults to ``None``: ``"incremental"`` for the
-            conditional divergence, ``"exact"`` for the others.
+            and ``split="halves"`` only; ``"exact"``: recompute the divergence
+            on every window, O(tau^2 d). Defaults to ``None``:
+            ``"incremental"`` for the conditional divergence with
+            ``split="halves"``, ``"exact"`` otherwise.
         compile (bool, optional): run the incremental step's torch ops through
             :func:`torch.compile` (for GPUs; on CPU the default compiled
             kernel is faster). Defaults to ``False``.
@@ -357,6 +375,7 @@ class MaxCondDivTransform(_WindowRewardTransform):
         done_key: NestedKey = "done",
         reset_key: NestedKey | None = None,
         divergence: Literal["conditional", "joint", "kl", "cmmd"] = "conditional",
+        split: Split = "halves",
         method: Literal["incremental", "exact"] | None = None,
         compile: bool = False,
         k: int = 1,
@@ -367,6 +386,7 @@ class MaxCondDivTransform(_WindowRewardTransform):
             sigma,
             sigma_y,
             divergence,
+            split,
             observation_keys=observation_keys,
             action_key=action_key,
             out_key=out_key,
@@ -378,7 +398,8 @@ class MaxCondDivTransform(_WindowRewardTransform):
             reset_key=reset_key,
         )
         if method is None:
-            method = "incremental" if divergence == "conditional" else "exact"
+            incremental = divergence == "conditional" and split == "halves"
+            method = "incremental" if incremental else "exact"
         if method not in ("incremental", "exact"):
             raise ValueError(
                 f"method must be 'incremental' or 'exact', got {method!r}."
@@ -387,6 +408,17 @@ class MaxCondDivTransform(_WindowRewardTransform):
             raise ValueError(
                 "method='incremental' computes the conditional divergence only; "
                 f"use method='exact' with divergence={divergence!r}."
+            )
+        if method == "incremental" and split != "halves":
+            raise ValueError(
+                "method='incremental' updates the row sums of halves only "
+                f"(split='halves'); use method='exact' with split={split!r}."
+            )
+        if divergence == "kl" and split != "halves":
+            raise ValueError(
+                "divergence='kl' needs split='halves': the k-NN distances are 0 "
+                "between overlapping parts and undefined for a one-sample "
+                f"current part, got split={split!r}."
             )
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise ValueError(f"k must be an integer >= 1, got {k!r}.")
@@ -401,7 +433,12 @@ class MaxCondDivTransform(_WindowRewardTransform):
         self.lam = _check_positive("lam", lam)
         exact = self._divergence_fn() if method == "exact" else None
         self._windows = Windows(
-            tau, self.sigma, self.sigma_y, exact=exact, compile=self.compile
+            tau,
+            self.sigma,
+            self.sigma_y,
+            exact=exact,
+            compile=self.compile,
+            split=split,
         )
         self._nonfinite = 0
         self._warned = False
@@ -460,17 +497,22 @@ class MaxCondDivTransform(_WindowRewardTransform):
     ) -> Tensor:
         """Each row of a trajectory batch ``[..., T]`` from an empty window
         (emptied where ``done``), all steps at once for the conditional
-        divergence (:mod:`torchrl_maxconddiv.batched`). The env-side state is
+        divergence with ``split="halves"`` (:mod:`torchrl_maxconddiv.batched`),
+        step by step on the exact engine otherwise. The env-side state is
         not touched; to carry windows across consecutive collector batches use
         :class:`MaxCondDivPostProc`."""
         z, x_dim, done = self._trajectory_inputs(tensordict, next_tensordict)
-        if self.divergence == "conditional":
+        if self.divergence == "conditional" and self.split == "halves":
             reward, _ = trajectory_ccsd(
                 z, done, x_dim, self.tau, self.sigma, self.sigma_y
             )
             return reward
         windows = Windows(
-            self.tau, self.sigma, self.sigma_y, exact=self._divergence_fn()
+            self.tau,
+            self.sigma,
+            self.sigma_y,
+            exact=self._divergence_fn(),
+            split=self.split,
         )
         engine = windows.prepare(torch.Size([z.shape[0]]), z.shape[-1], z.device)
         return self._finite(engine.trajectory(z, x_dim, done))

@@ -10,11 +10,49 @@ holds each ``n``. These functions never modify their inputs.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Literal
 
 import torch
 from torch import Tensor
 
-__all__ = ["window_divergence"]
+__all__ = ["SPLITS", "Split", "check_split", "split_bounds", "window_divergence"]
+
+#: How a window of ``n`` transitions is cut into former and current (see
+#: :func:`split_bounds`).
+SPLITS: tuple[str, ...] = ("halves", "overlap", "newest")
+Split = Literal["halves", "overlap", "newest"]
+
+
+def check_split(split: object) -> str:
+    """``split`` if it is one of :data:`SPLITS`; a :class:`ValueError` otherwise."""
+    if not isinstance(split, str) or split not in SPLITS:
+        raise ValueError(f"split must be one of {', '.join(SPLITS)}, got {split!r}.")
+    return split
+
+
+def split_bounds(n: int, split: Split = "halves") -> tuple[int, int]:
+    """Where a window of ``n >= 2`` transitions, oldest first, is cut.
+
+    Returns ``(n_former, current_start)``: former = transitions
+    ``[0, n_former)``, current = ``[current_start, n)``.
+
+    - ``"halves"``: former = the oldest ``n // 2``, current = the rest (the
+      paper's Proposition 2, ``tau`` and ``tau`` once the window is full);
+    - ``"overlap"``: former = the oldest ``n - 1``, current = all ``n`` (the
+      overlapping fractions of the paper's Fig. 1 caption, "consistent with
+      Storck et al.");
+    - ``"newest"``: former = the oldest ``n - 1``, current = the newest one
+      alone.
+
+    Former is never empty and never holds the newest transition.
+
+    Examples:
+        >>> [split_bounds(5, s) for s in SPLITS]
+        [(2, 2), (4, 0), (4, 4)]
+    """
+    if check_split(split) == "halves":
+        return n // 2, n // 2
+    return n - 1, (0 if split == "overlap" else n - 1)
 
 
 def window_divergence(
@@ -22,11 +60,15 @@ def window_divergence(
     lengths: Tensor,
     x_dim: int,
     divergence: Callable[..., Tensor],
+    *,
+    split: Split = "halves",
     **kwargs,
 ) -> Tensor:
-    """The divergence of each env's window: former = oldest ``n // 2``, current = rest.
+    """The divergence between the former and current parts of each env's window.
 
-    Windows with fewer than two transitions get 0. Envs are grouped by ``n`` so
+    With ``split="halves"`` (the default) former = the oldest ``n // 2``
+    transitions and current = the rest; see :func:`split_bounds` for the
+    others. Windows with fewer than two transitions get 0. Envs are grouped by ``n`` so
     that each group is one batched call of ``divergence`` (all windows share one
     ``n`` once full).
 
@@ -38,6 +80,8 @@ def window_divergence(
         divergence (Callable): an estimator with the signature of
             :func:`torchrl_maxconddiv.ccsd`, ``divergence(x_f, y_f, x_c, y_c,
             **kwargs)``.
+        split (str): ``"halves"``, ``"overlap"`` or ``"newest"``
+            (:func:`split_bounds`). Defaults to ``"halves"``.
         **kwargs: passed to ``divergence`` (e.g. ``sigma``, ``sigma_y``).
 
     Returns:
@@ -54,14 +98,15 @@ def window_divergence(
         >>> float(reward[1])
         0.0
     """
+    check_split(split)  # also for a batch of windows below two transitions
     out = window.new_zeros(window.shape[0])
     for n in torch.unique(lengths[lengths >= 2]).tolist():
         rows = (lengths == n).nonzero().squeeze(-1)
         w = window[rows, :n]
         x, y = w[..., :x_dim], w[..., x_dim:]
-        half = n // 2
+        n_former, first = split_bounds(n, split)
         out[rows] = divergence(
-            x[:, :half], y[:, :half], x[:, half:], y[:, half:], **kwargs
+            x[:, :n_former], y[:, :n_former], x[:, first:], y[:, first:], **kwargs
         )
     return out
 

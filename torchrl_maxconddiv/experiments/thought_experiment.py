@@ -30,11 +30,14 @@ Objectives:
     states, instead of the histogram's Shannon entropy.
 
 The window holds the last ``n = min(t + 1, window)`` transitions, the candidate
-one included. With ``split="halves"`` (the default) former = the oldest
-``n // 2`` and current = the rest, as in
-:class:`torchrl_maxconddiv.MaxCondDivTransform`; with ``split="last"`` former =
+one included, and is cut into former and current as
+:class:`torchrl_maxconddiv.MaxCondDivTransform` cuts its windows
+(:func:`torchrl_maxconddiv.window.split_bounds`): with ``split="halves"`` (the
+default) former = the oldest ``n // 2`` and current = the rest; with
+``split="overlap"`` former = the ``n - 1`` earlier transitions and current = all
+``n``; with ``split="newest"`` (or ``"last"``, its earlier name here) former =
 the ``n - 1`` earlier transitions and current = the candidate one alone (the
-paper's narrative of Section 4.1 compares the new move with the buffer). In both,
+paper's narrative of Section 4.1 compares the new move with the buffer). In all,
 ``x = (s_t, a_t)``,
 ``a_t`` the 2-D unit displacement vector (not the angle, which wraps around at
 :math:`2\pi`), ``y = s_{t+1}`` and kernel width ``sigma`` on both. The paper's
@@ -70,6 +73,8 @@ import torch
 from torch import Tensor
 
 from torchrl_maxconddiv.functional import ccsd, joint_csd, log_gaussian_kernel
+from torchrl_maxconddiv.window import SPLITS as _WINDOW_SPLITS
+from torchrl_maxconddiv.window import split_bounds
 
 __all__ = [
     "ALL_POLICIES",
@@ -107,9 +112,12 @@ _DIVERGENCES: dict[str, Callable[..., Tensor]] = {
     "maxjdiv": joint_csd,
     "maxconddiv": ccsd,
 }
-Split = Literal["halves", "last"]
-#: The former/current splits of the divergence window (see :func:`window_scores`).
-SPLITS: tuple[str, ...] = ("halves", "last")
+Split = Literal["halves", "overlap", "newest", "last"]
+#: The former/current splits of the divergence window (see :func:`window_scores`):
+#: the transform's (:data:`torchrl_maxconddiv.window.SPLITS`), and ``"last"``, the
+#: name this experiment gave ``"newest"`` first (its committed runs use it).
+SPLITS: tuple[str, ...] = (*_WINDOW_SPLITS, "last")
+_ALIASES = {"last": "newest"}
 _DTYPE = torch.float64
 _TIE_RTOL = 1e-9
 _FILES = ("config.json", "timing.json", "fireworks.png", "metrics.json")
@@ -160,12 +168,15 @@ def window_scores(
         sigma: kernel width on ``x = (s_t, a_t)`` and ``y = s_{t+1}``.
         window: the window size ``2 tau``.
         split: how the last ``n = min(t + 1, window)`` transitions (the
-            candidate one last) are cut into former and current. ``"halves"``:
-            former = the oldest ``n // 2``, current = the rest (what
-            :class:`~torchrl_maxconddiv.MaxCondDivTransform` does).
-            ``"last"``: former = the ``n - 1`` earlier ones, current = the
-            candidate transition alone (the reading of the paper's narrative of
-            Section 4.1, in which the new move is compared with the buffer).
+            candidate one last) are cut into former and current, as
+            :class:`~torchrl_maxconddiv.MaxCondDivTransform` cuts its windows
+            (:func:`~torchrl_maxconddiv.window.split_bounds`). ``"halves"``:
+            former = the oldest ``n // 2``, current = the rest.
+            ``"overlap"``: former = the ``n - 1`` earlier ones, current = all
+            ``n``. ``"newest"`` (or ``"last"``, the same): former = the
+            ``n - 1`` earlier ones, current = the candidate transition alone
+            (the reading of the paper's narrative of Section 4.1, in which the
+            new move is compared with the buffer).
 
     Returns:
         ``[trials, K]``: the divergence between former and current; 0 while
@@ -189,11 +200,11 @@ def window_scores(
     y_past = states[:, t - past + 1 : t + 1]
     x_cand = torch.cat([s_t[:, None].expand(trials, k, 2), candidates], dim=-1)
     y_cand = s_t[:, None] + candidates
-    n_former = n // 2 if split == "halves" else n - 1
-    # The former half is the same for every candidate: broadcast it.
+    n_former, first = split_bounds(n, _ALIASES.get(split, split))
+    # The former part never holds the candidate: broadcast it to every one.
     x_f, y_f = x_past[:, None, :n_former], y_past[:, None, :n_former]
-    x_rest = x_past[:, None, n_former:].expand(trials, k, -1, -1)
-    y_rest = y_past[:, None, n_former:].expand(trials, k, -1, -1)
+    x_rest = x_past[:, None, first:].expand(trials, k, -1, -1)
+    y_rest = y_past[:, None, first:].expand(trials, k, -1, -1)
     x_c = torch.cat([x_rest, x_cand[:, :, None]], dim=-2)
     y_c = torch.cat([y_rest, y_cand[:, :, None]], dim=-2)
     return divergence(x_f, y_f, x_c, y_c, sigma=sigma)
@@ -487,9 +498,10 @@ def _resolve_config(
         "maxent_objective": "Shannon entropy (nats) of the histogram of all "
         "visited states over unit cells centred on integer points",
         "divergence_window": "last n = min(t + 1, window) transitions incl. the "
-        "candidate; former = oldest n // 2 (split 'halves') or the n - 1 earlier "
-        "ones (split 'last'); x = (s_t, unit move), y = s_{t+1}; score 0 while "
-        "n < 2",
+        "candidate; split 'halves': former = oldest n // 2, current = the rest; "
+        "'overlap': former = the n - 1 earlier ones, current = all n; 'newest' "
+        "(= 'last'): former = the n - 1 earlier ones, current = the candidate; "
+        "x = (s_t, unit move), y = s_{t+1}; score 0 while n < 2",
         "dtype": "float64",
     }
 
@@ -517,12 +529,14 @@ def run_thought_experiment(
         n_directions: candidate directions per step of the greedy policies.
         sigma: kernel width (Table 2: 1).
         window: the divergence window ``2 tau`` (Table 2: 50).
-        split: ``"halves"`` (former = oldest ``n // 2``, as in the transform) or
-            ``"last"`` (former = the earlier transitions, current = the candidate
-            one); see :func:`window_scores`.
+        split: ``"halves"`` (former = oldest ``n // 2``, the transform's
+            default), ``"overlap"`` (former = the earlier transitions, current =
+            all of them) or ``"newest"`` / ``"last"`` (former = the earlier
+            transitions, current = the candidate one); see
+            :func:`window_scores`.
 
     Returns:
-        ``{"config": resolved config, "trajectories": {policy: array [trials,
+        dict: ``{"config": resolved config, "trajectories": {policy: array [trials,
         steps + 1, 2]}, "metrics": {policy: trajectory_metrics(...)},
         "runtime_s": {policy: wall-clock seconds}}``.
 
@@ -690,9 +704,10 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         "--split",
         default="halves",
         metavar="SPLIT",
-        help="former/current split of the divergence window: halves (default, "
-        "as in MaxCondDivTransform) or last (the candidate move against the "
-        "earlier ones)",
+        help="former/current split of the divergence window, as "
+        "MaxCondDivTransform's split: halves (default), overlap (the earlier "
+        "moves against all of them) or newest, alias last (the candidate move "
+        "against the earlier ones)",
     )
     parser.add_argument(
         "--threads",

@@ -17,6 +17,7 @@ from typing import Any, Literal
 import numpy as np
 
 from torchrl_maxconddiv.envs import ENV_NAMES, env_facts, paper_ccsd
+from torchrl_maxconddiv.window import SPLITS
 
 __all__ = [
     "LOGGERS",
@@ -158,6 +159,10 @@ class RunConfig:
     kl_k: int = 1
     #: cmmd: the ridge ``lambda`` of the conditional MMD (``> 0``).
     cmmd_lambda: float = 0.1
+    #: maxconddiv, maxjdiv, cmmd: how each window is cut into former and
+    #: current: ``"halves"``, ``"overlap"`` or ``"newest"`` (``docs/transform.md``);
+    #: the last two run the exact O(tau^2 d) estimator.
+    split: str = "halves"
     #: re3, rise: the ``k`` of the k-NN distance.
     knn_k: int = 3
     #: re3, rise: states each env's k-NN memory keeps.
@@ -266,6 +271,9 @@ def check_config(config: RunConfig) -> None:
             f"got {config.kl_k}.",
         )
     check_positive("cmmd_lambda", config.cmmd_lambda)
+    check_choice("split", config.split, SPLITS)
+    if config.method == "kl" and config.split != "halves":
+        raise ConfigError("split", f"must be 'halves' for kl, got {config.split!r}.")
     check_int("knn_k", config.knn_k, 1)
     check_int("knn_memory", config.knn_memory, 1)
     check_positive("rise_alpha", config.rise_alpha)

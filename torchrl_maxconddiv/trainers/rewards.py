@@ -103,13 +103,19 @@ def _dims(probe: EnvBase) -> tuple[int, int]:
 
 def _maxconddiv(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
     sigma, tau = config.ccsd()
-    return IntrinsicReward(MaxCondDivTransform(tau, sigma, replace_reward=True))
+    transform = MaxCondDivTransform(tau, sigma, replace_reward=True, split=config.split)
+    return IntrinsicReward(transform)
 
 
 def _maxjdiv(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
     sigma, tau = config.ccsd()
     transform = MaxCondDivTransform(
-        tau, sigma, replace_reward=True, divergence="joint", method="exact"
+        tau,
+        sigma,
+        replace_reward=True,
+        divergence="joint",
+        method="exact",
+        split=config.split,
     )
     return IntrinsicReward(transform)
 
@@ -125,7 +131,12 @@ def _kl(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
 def _cmmd(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
     sigma, tau = config.ccsd()
     transform = MaxCondDivTransform(
-        tau, sigma, replace_reward=True, divergence="cmmd", lam=config.cmmd_lambda
+        tau,
+        sigma,
+        replace_reward=True,
+        divergence="cmmd",
+        lam=config.cmmd_lambda,
+        split=config.split,
     )
     return IntrinsicReward(transform)
 
