@@ -198,3 +198,33 @@ def test_the_comparison_figures_are_drawn(two_by_two):
     for name in summary["figures"]:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "![visits.png](visits.png)" in (out / "summary.md").read_text()
+
+
+def test_a_registered_method_trains_and_compares(tmp_path):
+    """``register_method`` adds a reward that ``compare`` and the config accept;
+    existing names and non-identifiers are refused."""
+    from torchrl_maxconddiv.trainers import METHODS
+    from torchrl_maxconddiv.trainers.rewards import (
+        REWARDS,
+        IntrinsicReward,
+        register_method,
+    )
+    from torchrl_maxconddiv.transforms import MaxCondDivTransform
+
+    def build(config, probe):
+        return IntrinsicReward(MaxCondDivTransform(3, 1.0, replace_reward=True))
+
+    with pytest.raises(ValueError, match="exists already"):
+        register_method("maxconddiv", build)
+    with pytest.raises(ValueError, match="identifier"):
+        register_method("my method", build)
+    register_method("tiny_window", build)
+    try:
+        assert "tiny_window" in METHODS
+        summary = compare("maze", ["tiny_window"], [0], tmp_path, options=TINY)
+        assert summary["per_method"]["tiny_window"]["visited_cells"]["mean"] > 0
+        config = default_config("maze", "tiny_window")
+        assert config.method == "tiny_window"
+    finally:
+        REWARDS.pop("tiny_window")
+        METHODS.remove("tiny_window")

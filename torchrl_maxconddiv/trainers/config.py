@@ -36,8 +36,10 @@ __all__ = [
 ]
 
 LOGGERS = ("csv", "tensorboard", "wandb")
-#: The intrinsic rewards a run can train on (``--method``), and ``"random"``.
-METHODS = (
+#: The intrinsic rewards a run can train on (``--method``), and ``"random"``;
+#: a list, which :func:`~torchrl_maxconddiv.trainers.rewards.register_method`
+#: extends in place.
+METHODS = [
     "maxconddiv",
     "maxjdiv",
     "kl",
@@ -49,7 +51,7 @@ METHODS = (
     "msee",
     "maxrenyi",
     "random",
-)
+]
 #: The methods trained as a growing mixture of policies
 #: (:mod:`~torchrl_maxconddiv.trainers.mixture`).
 MIXTURE_METHODS = ("msee", "maxrenyi")

@@ -52,13 +52,25 @@ _AXES = {
 }
 
 
-def _pyplot():
-    import matplotlib
+class _Figures:
+    """pyplot's ``subplots`` and ``close`` on plain ``Figure`` objects: no
+    backend is chosen and no global figure is made, so the caller's
+    matplotlib (a notebook's inline figures) is left as it was."""
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    @staticmethod
+    def subplots(*args, figsize=None, **kwargs):
+        from matplotlib.figure import Figure
 
-    return plt
+        fig = Figure(figsize=figsize)
+        return fig, fig.subplots(*args, **kwargs)
+
+    @staticmethod
+    def close(fig) -> None:
+        pass  # a plain Figure is freed with its last reference
+
+
+def _pyplot() -> type[_Figures]:
+    return _Figures
 
 
 def _save(fig, plt, path: str | os.PathLike) -> Path:

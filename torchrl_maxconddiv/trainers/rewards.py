@@ -35,10 +35,10 @@ from torchrl_maxconddiv.envs import env_facts
 from torchrl_maxconddiv.icm import ICMLoss, ICMModule, ICMTransform
 from torchrl_maxconddiv.knn_rewards import RE3Transform, RISETransform
 from torchrl_maxconddiv.rnd import make_rnd
-from torchrl_maxconddiv.trainers.config import RunConfig
+from torchrl_maxconddiv.trainers.config import METHODS, RunConfig
 from torchrl_maxconddiv.transforms import MaxCondDivTransform
 
-__all__ = ["REWARDS", "IntrinsicReward", "make_reward"]
+__all__ = ["REWARDS", "IntrinsicReward", "make_reward", "register_method"]
 
 
 @dataclass
@@ -231,6 +231,31 @@ REWARDS: dict[str, Callable[[RunConfig, EnvBase], IntrinsicReward]] = {
     "maxrenyi": _cell_table,
     "random": _maxconddiv,
 }
+
+
+def register_method(
+    name: str, build: Callable[[RunConfig, EnvBase], IntrinsicReward]
+) -> None:
+    """Makes ``build`` the reward of ``--method name``.
+
+    ``build(config, probe env) -> IntrinsicReward``: its transform must follow
+    the package's reward contract with ``replace_reward=True``
+    (:class:`~torchrl_maxconddiv.intrinsic.IntrinsicRewardTransform`). The
+    name joins :data:`~torchrl_maxconddiv.trainers.config.METHODS`, so
+    ``train``, ``compare`` and a command-line parser built afterwards accept
+    it; it trains the env's trainer (DQN or PPO) like every other reward.
+
+    Raises:
+        ValueError: ``name`` is not an identifier, or is a method already.
+    """
+    if not isinstance(name, str) or not name.isidentifier():
+        raise ValueError(f"name must be an identifier, got {name!r}.")
+    if name in REWARDS or name in METHODS:
+        raise ValueError(f"method {name!r} exists already.")
+    if not callable(build):
+        raise TypeError(f"build must be callable, got {type(build).__name__}.")
+    REWARDS[name] = build
+    METHODS.append(name)
 
 
 def make_reward(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
