@@ -66,8 +66,8 @@ class EnvFacts:
     task: str = ""
 
 
-#: The env names of :func:`make_env` and their facts.
 _CELLS = Grid((0, 1), (-0.5, -0.5), (19.5, 19.5), (MAZE_SIZE, MAZE_SIZE))
+#: The env names of :func:`make_env` and their facts.
 ENV_FACTS: dict[str, EnvFacts] = {
     # grid: (row, col), one cell per integer position.
     "maze": EnvFacts(
