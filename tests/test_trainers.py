@@ -6,6 +6,7 @@ import functools
 import io
 import json
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from reference import window_rewards
+from tensordict import TensorDict
 from torchrl.envs import RewardSum
 
 import torchrl_maxconddiv.evaluation as evaluation
@@ -1100,8 +1102,8 @@ class TestMethods:
             assert reward.transform.divergence == divergence[config.method]
             counted = method_run["metrics"]["reward_nonfinite_count"]
             assert counted == reward.transform.nonfinite_count
-        else:
-            assert "reward_nonfinite_count" not in method_run["metrics"]
+        else:  # counted by the loop for every reward
+            assert method_run["metrics"]["reward_nonfinite_count"] == 0
         steps, logged = read_scalars(RunFolder(path))["train/intrinsic_reward"]
         assert len(logged) == len(method_run["batches"]) == steps.size
         for batch, value in zip(method_run["batches"], logged, strict=True):
@@ -1163,3 +1165,27 @@ class TestMethods:
         assert not (tmp_path / "run").exists()
         with pytest.raises(ConfigError, match="method"):
             check(tiny_random(method="icm"))
+
+
+def test_non_finite_rewards_are_zeroed_counted_and_resumed():
+    """The loop's guard: non-finite trained rewards become 0 before any update,
+    are counted (and the count is in the stats' checkpointed state), with one
+    warning."""
+    stats = TrainStats("maze")
+    reward = torch.tensor([[1.0], [float("nan")], [float("inf")], [2.0]])
+    batch = TensorDict(
+        {"next": {"reward": reward.clone(), "intrinsic_reward": reward.clone()}},
+        batch_size=[4],
+    )
+    with pytest.warns(RuntimeWarning, match="non-finite intrinsic rewards"):
+        assert stats.zero_nonfinite(batch) == 2
+    expected = torch.tensor([[1.0], [0.0], [0.0], [2.0]])
+    assert torch.equal(batch["next", "reward"], expected)
+    assert torch.equal(batch["next", "intrinsic_reward"], expected)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # warned once only
+        batch["next", "reward"][0] = float("nan")
+        assert stats.zero_nonfinite(batch) == 1
+    again = TrainStats("maze")
+    again.load_state_dict(stats.state_dict())
+    assert again.nonfinite == stats.nonfinite == 3

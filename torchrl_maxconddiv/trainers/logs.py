@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import sys
 import time
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -99,18 +100,49 @@ class TrainStats:
         self._start = time.perf_counter()
         self._start_frames: int | None = None
         self.last: dict[str, float] = {}
+        self.nonfinite = 0
 
     def state_dict(self) -> dict[str, Any]:
         return {
             "visited": self.visited.copy(),
             "episodes": self.episodes,
             "last": dict(self.last),
+            "nonfinite": self.nonfinite,
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         self.visited = np.array(state["visited"], dtype=bool)
         self.episodes = int(state["episodes"])
         self.last = dict(state["last"])
+        self.nonfinite = int(state.get("nonfinite", 0))
+
+    def zero_nonfinite(self, batch: TensorDictBase) -> int:
+        """Writes 0 over the batch's non-finite rewards (the trained
+        ``("next", "reward")`` and ``("next", "intrinsic_reward")``), counts
+        them in :attr:`nonfinite` (``reward_nonfinite_count`` in
+        ``metrics.json``) and warns at the first; returns the batch's count.
+        A reward that writes 0 and counts by itself (``--method kl``) leaves
+        none here."""
+        nxt = batch["next"]
+        found = 0
+        for key in ("reward", "intrinsic_reward"):
+            value = nxt.get(key)
+            bad = ~torch.isfinite(value)
+            if bad.any():
+                count = int(bad.sum())
+                if key == "reward":
+                    found = count
+                value.masked_fill_(bad, 0.0)
+        if found and not self.nonfinite:
+            warnings.warn(
+                f"{found} non-finite intrinsic rewards in a batch: written as 0 "
+                "and counted (reward_nonfinite_count in metrics.json); further "
+                "ones are not warned about.",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        self.nonfinite += found
+        return found
 
     def _cells(self, states: torch.Tensor) -> np.ndarray:
         states = states.reshape(-1, states.shape[-1]).double().numpy()

@@ -196,7 +196,8 @@ def _loop(config, run, build, checkpoint, stop_after_batches):
         batches += 1
         batches_this_call += 1
 
-        # Learn: the reward's own networks, then the agent.
+        # Learn: the reward's own networks, then the agent (on finite rewards).
+        stats.zero_nonfinite(batch)
         extra = dict(reward.update(batch))
         if algorithm.update is not None:
             extra = {**algorithm.update(batch, frames), **extra}
@@ -217,6 +218,9 @@ def _loop(config, run, build, checkpoint, stop_after_batches):
     if stopped:
         return None
     counts = dict(reward.run_counts())
+    counts["reward_nonfinite_count"] = (
+        counts.get("reward_nonfinite_count", 0) + stats.nonfinite
+    )
     if algorithm.counts is not None:
         counts.update(algorithm.counts())
     return finish_run(
