@@ -39,7 +39,7 @@ from torchrl_maxconddiv.trainers import (
 )
 from torchrl_maxconddiv.trainers.evaluate import evaluate_policy
 from torchrl_maxconddiv.trainers.logs import Progress, TrainStats, read_scalars
-from torchrl_maxconddiv.trainers.loop import checkpoint_due
+from torchrl_maxconddiv.trainers.loop import checkpoint_due, prepare_batch
 from torchrl_maxconddiv.trainers.run_folder import (
     CHECKPOINT_VERSION,
     EVAL_STATES,
@@ -1189,3 +1189,27 @@ def test_non_finite_rewards_are_zeroed_counted_and_resumed():
     again = TrainStats("maze")
     again.load_state_dict(stats.state_dict())
     assert again.nonfinite == stats.nonfinite == 3
+
+
+@pytest.mark.parametrize("as_truncation", [False, True])
+def test_terminal_as_truncation_clears_terminated_only(as_truncation):
+    config = tiny_dqn(terminal_as_truncation=as_truncation)
+    config.check()
+    terminated = torch.tensor([[False], [True], [False]])
+    batch = TensorDict(
+        {
+            "next": {
+                "reward": torch.rand(3, 1) + 0.5,
+                "intrinsic_reward": torch.rand(3, 1) + 0.5,
+                "terminated": terminated.clone(),
+                "done": terminated.clone(),
+            }
+        },
+        batch_size=[3],
+    )
+    prepare_batch(batch, config, TrainStats("mountaincar"))
+    assert torch.equal(batch["next", "done"], terminated)
+    expected = torch.zeros_like(terminated) if as_truncation else terminated
+    assert torch.equal(batch["next", "terminated"], expected)
+    with pytest.raises(ConfigError, match="terminal_as_truncation"):
+        tiny_dqn(terminal_as_truncation=1).check()

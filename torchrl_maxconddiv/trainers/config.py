@@ -197,6 +197,13 @@ class RunConfig:
     renyi_alpha: float = 0.5
     #: maxrenyi: cells per dimension of a box action (continuous envs).
     renyi_action_bins: int = 2
+    #: Learn as if every episode end were a truncation: the trained batch's
+    #: ``("next", "terminated")`` is set to False (``done`` still ends the
+    #: episode), so the value bootstraps through terminal states (a
+    #: non-episodic intrinsic return, as RND's paper does). The default keeps
+    #: the env's terminations (an intrinsic reward that is positive then
+    #: teaches to avoid them).
+    terminal_as_truncation: bool = False
     #: The paper's observation noise: states (and continuous actions) rounded to
     #: two decimals, before the intrinsic reward sees them.
     rounding: bool = True
@@ -297,6 +304,7 @@ def check_config(config: RunConfig) -> None:
     check_number(
         "rnd_update_fraction", config.rnd_update_fraction, high=1.0, closed="(]"
     )
+    check_bool("terminal_as_truncation", config.terminal_as_truncation)
     check_bool("rounding", config.rounding)
     check_int("checkpoint_every", config.checkpoint_every, 1)
     check_int("eval_steps", config.eval_steps, 1)

@@ -54,6 +54,7 @@ from torchrl_maxconddiv.trainers.train_env import (
 __all__ = [
     "Algorithm",
     "checkpoint_due",
+    "prepare_batch",
     "restore_training",
     "train_loop",
     "training_state",
@@ -196,8 +197,8 @@ def _loop(config, run, build, checkpoint, stop_after_batches):
         batches += 1
         batches_this_call += 1
 
-        # Learn: the reward's own networks, then the agent (on finite rewards).
-        stats.zero_nonfinite(batch)
+        # Learn: the reward's own networks, then the agent.
+        prepare_batch(batch, config, stats)
         extra = dict(reward.update(batch))
         if algorithm.update is not None:
             extra = {**algorithm.update(batch, frames), **extra}
@@ -233,6 +234,16 @@ def _loop(config, run, build, checkpoint, stop_after_batches):
         logger=logger,
         reward_counts=counts,
     )
+
+
+def prepare_batch(batch: TensorDictBase, config: RunConfig, stats: TrainStats) -> None:
+    """What every update sees, in place: non-finite rewards written as 0 and
+    counted (:meth:`TrainStats.zero_nonfinite`); with
+    ``config.terminal_as_truncation``, no terminal state
+    (``("next", "terminated")`` False; ``done`` is left as it was)."""
+    stats.zero_nonfinite(batch)
+    if config.terminal_as_truncation:
+        batch.get(("next", "terminated")).fill_(False)
 
 
 def restore_training(
