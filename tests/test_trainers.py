@@ -40,6 +40,7 @@ from torchrl_maxconddiv.trainers import (
 from torchrl_maxconddiv.trainers.evaluate import evaluate_policy
 from torchrl_maxconddiv.trainers.logs import Progress, TrainStats, read_scalars
 from torchrl_maxconddiv.trainers.loop import checkpoint_due, prepare_batch
+from torchrl_maxconddiv.trainers.rewards import RunningRewardStd
 from torchrl_maxconddiv.trainers.run_folder import (
     CHECKPOINT_VERSION,
     EVAL_STATES,
@@ -1213,3 +1214,44 @@ def test_terminal_as_truncation_clears_terminated_only(as_truncation):
     assert torch.equal(batch["next", "terminated"], expected)
     with pytest.raises(ConfigError, match="terminal_as_truncation"):
         tiny_dqn(terminal_as_truncation=1).check()
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.lists(st.integers(1, 40), min_size=1, max_size=6))
+def test_running_reward_std_is_the_std_of_all_rewards_seen(seed, sizes):
+    """Each batch's reward is divided by the population std (float64 numpy)
+    of every intrinsic reward up to and including it; a state round trip
+    continues the same statistics."""
+    rng = np.random.default_rng(seed)
+    scale, seen = RunningRewardStd(), []
+    for size in sizes:
+        raw = rng.normal(rng.uniform(-2, 3), rng.uniform(0.1, 4), size=(size, 1))
+        seen.append(raw)
+        batch = TensorDict(
+            {
+                "next": {
+                    "reward": torch.tensor(raw, dtype=torch.float32),
+                    "intrinsic_reward": torch.tensor(raw, dtype=torch.float32),
+                }
+            },
+            batch_size=[size],
+        )
+        scale(batch)
+        std = np.concatenate(seen).std() if sum(map(len, seen)) > 1 else 0.0
+        np.testing.assert_allclose(
+            batch["next", "reward"].numpy(), raw / (std + 1e-8), rtol=1e-5
+        )
+        np.testing.assert_allclose(batch["next", "intrinsic_reward"].numpy(), raw)
+        copy = RunningRewardStd()
+        copy.load_state_dict(scale.state_dict())
+        scale = copy
+    assert scale.count == sum(sizes)
+
+
+def test_reward_norm_run_resumes_exactly(tmp_path):
+    config = tiny_dqn(reward_norm="std")
+    train(config, tmp_path / "a")
+    run_killed_and_resumed(config, tmp_path / "b", kill_after=4)
+    assert_same_runs(tmp_path / "a", tmp_path / "b", ("policy", "loss", "reward_scale"))
+    with pytest.raises(ConfigError, match="reward_norm"):
+        tiny_dqn(reward_norm="max").check()

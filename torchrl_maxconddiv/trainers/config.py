@@ -197,6 +197,10 @@ class RunConfig:
     renyi_alpha: float = 0.5
     #: maxrenyi: cells per dimension of a box action (continuous envs).
     renyi_action_bins: int = 2
+    #: Scale of the trained intrinsic reward: ``"none"``, or ``"std"``, divided
+    #: by the running standard deviation of all intrinsic rewards collected
+    #: (not centred; :class:`~torchrl_maxconddiv.trainers.rewards.RunningRewardStd`).
+    reward_norm: Literal["none", "std"] = "none"
     #: Learn as if every episode end were a truncation: the trained batch's
     #: ``("next", "terminated")`` is set to False (``done`` still ends the
     #: episode), so the value bootstraps through terminal states (a
@@ -304,6 +308,7 @@ def check_config(config: RunConfig) -> None:
     check_number(
         "rnd_update_fraction", config.rnd_update_fraction, high=1.0, closed="(]"
     )
+    check_choice("reward_norm", config.reward_norm, ("none", "std"))
     check_bool("terminal_as_truncation", config.terminal_as_truncation)
     check_bool("rounding", config.rounding)
     check_int("checkpoint_every", config.checkpoint_every, 1)

@@ -43,7 +43,7 @@ from torchrl_maxconddiv.trainers.resume import (
     seed_everything,
     snapshot_collector,
 )
-from torchrl_maxconddiv.trainers.rewards import make_reward
+from torchrl_maxconddiv.trainers.rewards import RunningRewardStd, make_reward
 from torchrl_maxconddiv.trainers.run_folder import CHECKPOINT_VERSION, RunFolder
 from torchrl_maxconddiv.trainers.train_env import (
     make_probe_env,
@@ -167,6 +167,9 @@ def _loop(config, run, build, checkpoint, stop_after_batches):
     state_holders = dict(algorithm.state)
     if reward.loss is not None:
         state_holders["reward"] = reward
+    scale = RunningRewardStd() if config.reward_norm == "std" else None
+    if scale is not None:
+        state_holders["reward_scale"] = scale
 
     batches, train_seconds, frames = 0, 0.0, 0
     if checkpoint is not None:  # every piece of state, the RNGs last
@@ -198,7 +201,7 @@ def _loop(config, run, build, checkpoint, stop_after_batches):
         batches_this_call += 1
 
         # Learn: the reward's own networks, then the agent.
-        prepare_batch(batch, config, stats)
+        prepare_batch(batch, config, stats, scale)
         extra = dict(reward.update(batch))
         if algorithm.update is not None:
             extra = {**algorithm.update(batch, frames), **extra}
@@ -236,12 +239,20 @@ def _loop(config, run, build, checkpoint, stop_after_batches):
     )
 
 
-def prepare_batch(batch: TensorDictBase, config: RunConfig, stats: TrainStats) -> None:
+def prepare_batch(
+    batch: TensorDictBase,
+    config: RunConfig,
+    stats: TrainStats,
+    scale: RunningRewardStd | None = None,
+) -> None:
     """What every update sees, in place: non-finite rewards written as 0 and
-    counted (:meth:`TrainStats.zero_nonfinite`); with
+    counted (:meth:`TrainStats.zero_nonfinite`); the reward divided by its
+    running std with ``scale`` (``reward_norm="std"``); with
     ``config.terminal_as_truncation``, no terminal state
     (``("next", "terminated")`` False; ``done`` is left as it was)."""
     stats.zero_nonfinite(batch)
+    if scale is not None:
+        scale(batch)
     if config.terminal_as_truncation:
         batch.get(("next", "terminated")).fill_(False)
 

@@ -38,7 +38,13 @@ from torchrl_maxconddiv.rnd import make_rnd
 from torchrl_maxconddiv.trainers.config import METHODS, RunConfig
 from torchrl_maxconddiv.transforms import MaxCondDivTransform
 
-__all__ = ["REWARDS", "IntrinsicReward", "make_reward", "register_method"]
+__all__ = [
+    "REWARDS",
+    "IntrinsicReward",
+    "RunningRewardStd",
+    "make_reward",
+    "register_method",
+]
 
 
 @dataclass
@@ -92,6 +98,53 @@ class IntrinsicReward:
         if self.loss is not None:
             self.loss.load_state_dict(state["loss"])
             self.optimizer.load_state_dict(state["optimizer"])
+
+
+class RunningRewardStd:
+    """Scales the trained reward by the running standard deviation of every
+    intrinsic reward collected so far (``reward_norm="std"``).
+
+    The statistics are exact over all rewards seen (Chan et al.'s parallel
+    update of the mean and the sum of squared deviations, float64); the
+    reward is divided, not centred, so its sign and its zero are kept
+    (RLeXplore's normalisation; TorchRL's ``VecNorm`` centres, which changes
+    what an episodic agent is paid for ending). Each batch is scaled by the
+    statistics including it. ``("next", "intrinsic_reward")`` keeps the raw
+    values (what is logged).
+    """
+
+    def __init__(self, eps: float = 1e-8) -> None:
+        self.eps = eps
+        self.count, self.mean, self.m2 = 0, 0.0, 0.0
+
+    def update(self, values: torch.Tensor) -> None:
+        values = values.detach().double().reshape(-1)
+        n = values.numel()
+        if n == 0:
+            return
+        mean = float(values.mean())
+        m2 = float(((values - mean) ** 2).sum())
+        total = self.count + n
+        delta = mean - self.mean
+        self.m2 += m2 + delta * delta * self.count * n / total
+        self.mean += delta * n / total
+        self.count = total
+
+    @property
+    def std(self) -> float:
+        """The population standard deviation of the rewards seen (0 before two)."""
+        return (self.m2 / self.count) ** 0.5 if self.count > 1 else 0.0
+
+    def __call__(self, batch: TensorDictBase) -> None:
+        """Updates with the batch's intrinsic rewards, then scales its reward."""
+        self.update(batch.get(("next", "intrinsic_reward")))
+        batch.get(("next", "reward")).div_(self.std + self.eps)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"count": self.count, "mean": self.mean, "m2": self.m2}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.count, self.mean, self.m2 = state["count"], state["mean"], state["m2"]
 
 
 def _dims(probe: EnvBase) -> tuple[int, int]:
