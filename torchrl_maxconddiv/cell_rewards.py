@@ -24,11 +24,8 @@ Examples:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import torch
 from tensordict import TensorDictBase
-from tensordict.utils import NestedKey
 from torch import Tensor
 
 from torchrl_maxconddiv.density import action_cells, grid_cells
@@ -53,9 +50,10 @@ class CellRewardTransform(IntrinsicRewardTransform):
             space, cut into ``action_bins`` cells per dimension; ``None``:
             one-hot actions, one cell each. Only for a state-action table.
         action_bins (int): cells per box action dimension. Defaults to 2.
-        observation_keys, action_key, out_key, reward_key, replace_reward,
-            beta, extrinsic_reward_key, done_key, reset_key: the reward
-            contract, see
+        **contract: the reward contract's keyword arguments
+            (``observation_keys``, ``action_key``, ``out_key``,
+            ``reward_key``, ``replace_reward``, ``beta``,
+            ``extrinsic_reward_key``, ``done_key``, ``reset_key``), see
             :class:`~torchrl_maxconddiv.intrinsic.IntrinsicRewardTransform`.
     """
 
@@ -69,27 +67,9 @@ class CellRewardTransform(IntrinsicRewardTransform):
         action_low: Tensor | None = None,
         action_high: Tensor | None = None,
         action_bins: int = 2,
-        observation_keys: NestedKey | Sequence[NestedKey] = "observation",
-        action_key: NestedKey = "action",
-        out_key: NestedKey = "intrinsic_reward",
-        reward_key: NestedKey = "reward",
-        replace_reward: bool = False,
-        beta: float | None = None,
-        extrinsic_reward_key: NestedKey = "extrinsic_reward",
-        done_key: NestedKey = "done",
-        reset_key: NestedKey | None = None,
+        **contract,
     ) -> None:
-        super().__init__(
-            observation_keys=observation_keys,
-            action_key=action_key,
-            out_key=out_key,
-            reward_key=reward_key,
-            replace_reward=replace_reward,
-            beta=beta,
-            extrinsic_reward_key=extrinsic_reward_key,
-            done_key=done_key,
-            reset_key=reset_key,
-        )
+        super().__init__(**contract)
         if not isinstance(grid, Grid):
             raise TypeError(f"grid must be a Grid, got {type(grid).__name__}.")
         if (action_low is None) != (action_high is None):
