@@ -28,7 +28,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
-from torchrl_maxconddiv.density import action_cells, grid_cells
+from torchrl_maxconddiv.density import action_cells, grid_cells, grid_edges
 from torchrl_maxconddiv.grid import Grid
 from torchrl_maxconddiv.intrinsic import IntrinsicRewardTransform
 
@@ -79,6 +79,7 @@ class CellRewardTransform(IntrinsicRewardTransform):
                 f"action_bins must be an integer >= 1, got {action_bins!r}."
             )
         self.grid = grid
+        self._edges = grid_edges(grid)  # once, not at every step
         self.action_bins = int(action_bins)
         self.register_buffer(
             "action_low", None if action_low is None else torch.as_tensor(action_low)
@@ -126,7 +127,7 @@ class CellRewardTransform(IntrinsicRewardTransform):
             states = self._features(next_tensordict, "next")
             where = "at time t+1"
         self._check_finite(**{f"observation {self.observation_keys} {where}": states})
-        cells = grid_cells(states, self.grid)
+        cells = grid_cells(states, self.grid, self._edges)
         if not self.state_action:
             return self.table[cells]
         actions, n_actions = action_cells(

@@ -38,12 +38,19 @@ __all__ = [
     "cell_distribution",
     "default_eps",
     "grid_cells",
+    "grid_edges",
     "msee_reward",
     "renyi_reward",
 ]
 
 
-def grid_cells(states: Tensor, grid: Grid) -> Tensor:
+def grid_edges(grid: Grid) -> list[Tensor]:
+    """The inner edges of each grid dimension as float64 tensors (for
+    :func:`grid_cells`; compute them once where cells are taken every step)."""
+    return [torch.as_tensor(e, dtype=torch.float64) for e in grid.edges()]
+
+
+def grid_cells(states: Tensor, grid: Grid, edges: list[Tensor] | None = None) -> Tensor:
     """The flat cell index of each state on ``grid``: ``[...]`` int64.
 
     The same cells as :func:`torchrl_maxconddiv.evaluation.cell_indices`
@@ -54,6 +61,7 @@ def grid_cells(states: Tensor, grid: Grid) -> Tensor:
         states: ``[..., D]`` states with ``D > max(grid.dims)``, finite in the
             grid's dimensions.
         grid: the grid.
+        edges: :func:`grid_edges` of ``grid``, if already computed.
     """
     if states.shape[-1] <= max(grid.dims):
         raise ValueError(
@@ -64,8 +72,8 @@ def grid_cells(states: Tensor, grid: Grid) -> Tensor:
     if not torch.isfinite(chosen).all():
         raise ValueError("states hold NaN or inf in the grid's dimensions.")
     flat = torch.zeros(states.shape[:-1], dtype=torch.int64, device=states.device)
-    for k, edges in enumerate(grid.edges()):
-        inner = torch.as_tensor(edges, dtype=torch.float64, device=states.device)
+    for k, inner in enumerate(grid_edges(grid) if edges is None else edges):
+        inner = inner.to(states.device)
         index = torch.bucketize(chosen[..., k].contiguous(), inner, right=True)
         flat = flat * grid.bins[k] + index
     return flat
