@@ -211,13 +211,18 @@ class TestEndToEnd:
             return original(*args, **kwargs)
 
         monkeypatch.setattr(ppo, "ClipPPOLoss", recording)
-        for config in (tiny_ppo(normalize_advantage=True), tiny_ppo()):
+        for config in (
+            tiny_ppo(variant="tanh_normal", normalize_advantage=True),
+            tiny_ppo(),
+        ):
             env = make_train_env(config)
             ppo.build_ppo(config, env)
             env.close()
         assert seen == [True, False]
         with pytest.raises(ConfigError, match="normalize_advantage"):
-            check(tiny_ppo(normalize_advantage="yes"))
+            check(tiny_ppo(variant="tanh_normal", normalize_advantage="yes"))
+        with pytest.raises(ConfigError, match="normalize_advantage"):
+            check(tiny_ppo(normalize_advantage=True))  # the paper variant's own
 
     def test_random(self, random_run):
         path, metrics = random_run
@@ -283,12 +288,31 @@ class TestEvaluateAgain:
         assert not np.array_equal(states["random", 1], states["random", 2])
 
     def test_deterministic_ppo_evaluation_is_the_mode(self, ppo_run, rollouts):
-        """``deterministic``: the TanhNormal's deterministic action, tanh(loc) of the
-        loaded actor's output mapped onto the action box; ``random`` samples."""
+        """``deterministic``: the Gaussian's mean, the loaded actor's ``loc``
+        (from the observation scaled by the saved statistics); ``random``
+        samples."""
         path, _ = ppo_run
+        _, policy = load_policy(path)
+        actor_net = policy.module[0]  # observation -> (observation_scaled, loc, scale)
+        for exploration in ("deterministic", "random"):
+            evaluate_run(path, steps=20, exploration=exploration)
+        assert len(rollouts) == 2
+        modes = []
+        for rollout in rollouts:
+            with torch.no_grad():
+                modes.append(actor_net(rollout.select("observation").clone())["loc"])
+        torch.testing.assert_close(rollouts[0]["action"], modes[0])
+        assert (rollouts[1]["action"] - modes[1]).abs().max() > 0.05
+
+    def test_deterministic_tanh_normal_evaluation_is_the_mode(self, tmp_path, rollouts):
+        """``variant="tanh_normal"``: tanh(loc) of the loaded actor's output
+        mapped onto the action box."""
+        path = tmp_path / "tanh"
+        train(tiny_ppo(variant="tanh_normal"), path)
         _, policy = load_policy(path)
         actor_net = policy.module[0].module[0]  # observation -> (loc, raw scale)
         box = make_env("hopper", maxconddiv=False).action_spec.space
+        rollouts.clear()
         for exploration in ("deterministic", "random"):
             evaluate_run(path, steps=20, exploration=exploration)
         assert len(rollouts) == 2
@@ -1107,9 +1131,14 @@ class TestMethods:
             assert method_run["metrics"]["reward_nonfinite_count"] == 0
         steps, logged = read_scalars(RunFolder(path))["train/intrinsic_reward"]
         assert len(logged) == len(method_run["batches"]) == steps.size
+        # the paper PPO trains on the reward / 10 (PPOConfig.reward_scale)
+        paper = getattr(config, "variant", None) == "paper"
         for batch, value in zip(method_run["batches"], logged, strict=True):
             intrinsic = batch["next", "intrinsic_reward"]
-            assert torch.equal(batch["next", "reward"], intrinsic)
+            if paper:
+                torch.testing.assert_close(batch["next", "reward"], 0.1 * intrinsic)
+            else:
+                assert torch.equal(batch["next", "reward"], intrinsic)
             assert value == pytest.approx(intrinsic.mean().item(), rel=1e-6)
         rewards = torch.cat(
             [b["next", "intrinsic_reward"] for b in method_run["batches"]]

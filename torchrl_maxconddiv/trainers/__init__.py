@@ -129,6 +129,8 @@ def config_from_dict(data: dict[str, Any]) -> RunConfig:
         raise ValueError(f"unknown algorithm {algorithm!r} in config.json.")
     cls = ALGORITHMS[algorithm][0]
     values = dict(data["config"])
+    if algorithm == "ppo":  # runs made before PPOConfig.variant used this PPO
+        values.setdefault("variant", "tanh_normal")
     for f in dataclasses.fields(cls):
         if isinstance(values.get(f.name), list):
             values[f.name] = tuple(values[f.name])

@@ -3,13 +3,19 @@
 The paper's PPO oracle for MuJoCo, with its Appendix B Table 3 hyper-parameters
 (the defaults of :class:`PPOConfig`), on TorchRL's pieces: a
 :class:`~torchrl.collectors.Collector` over the run's batched env, a
-``TanhNormal`` :class:`~torchrl.modules.ProbabilisticActor` and a
-:class:`~torchrl.modules.ValueOperator`, :class:`~torchrl.objectives.value.GAE`
-advantages, :class:`~torchrl.objectives.ClipPPOLoss`, and minibatches drawn
-without replacement from a :class:`~torchrl.data.TensorDictReplayBuffer`. The
-reward is MaxCondDiv's (``replace_reward=True``); the env's own reward is only
-logged. The loop of :func:`train_ppo` reads top to bottom; ``docs/training.md``
-explains every option and logged metric.
+:class:`~torchrl.modules.ProbabilisticActor` and a state-value critic,
+:class:`~torchrl.objectives.value.GAE` advantages,
+:class:`~torchrl.objectives.ClipPPOLoss`, and minibatches drawn without
+replacement from a :class:`~torchrl.data.TensorDictReplayBuffer`. Two variants:
+``"paper"`` (default), the public PPO whose option names Table 3 uses
+(``seolhokim/Mujoco-Pytorch``): a Gaussian policy with a state-independent
+std, normalised and clipped observations, the reward scaled by 1/10, advantages
+standardised per batch, a clipped value loss, separate optimisers, one env;
+``"tanh_normal"``, this package's first PPO. The reward is the run's intrinsic
+one (``replace_reward=True``); the env's own reward is only logged. The loop
+of :func:`train_ppo` reads top to bottom; ``docs/training.md`` explains every
+option, each behaviour of the paper variant, and where it departs from that
+code.
 
 Examples:
     >>> import tempfile
@@ -30,12 +36,25 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.nn import (
+    AddStateIndependentNormalScale,
+    NormalParamExtractor,
+    TensorDictModule,
+    TensorDictModuleBase,
+    TensorDictSequential,
+)
 from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import SamplerWithoutReplacement
 from torchrl.envs import EnvBase
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.envs.transforms.rnd import RunningMeanStd
+from torchrl.modules import (
+    MLP,
+    IndependentNormal,
+    ProbabilisticActor,
+    TanhNormal,
+    ValueOperator,
+)
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
@@ -57,9 +76,12 @@ from torchrl_maxconddiv.trainers.mixture import build_mixture
 from torchrl_maxconddiv.trainers.train_env import policy_in_key
 
 __all__ = [
+    "SCALED_KEY",
+    "ObservationScaler",
     "PPOConfig",
     "build_ppo",
     "check_ppo_config",
+    "make_ppo_loss",
     "make_ppo_modules",
     "train_ppo",
 ]
@@ -69,13 +91,34 @@ __all__ = [
 class PPOConfig(RunConfig):
     """PPO on the MaxCondDiv reward; defaults from the paper's Table 3.
 
-    ``num_epochs`` is not in Table 3 (10 is TorchRL's and CleanRL's MuJoCo
-    default). Table 3's ``layer_num 3`` is read as three linear layers (two
-    hidden layers of ``hidden_dim``), ``last_activation None`` as a linear
-    output layer; both networks use the same shape.
+    Two PPOs (``variant``). ``"paper"`` (the default) is the public PPO whose
+    option names Table 3 uses (``seolhokim/Mujoco-Pytorch``), built from
+    TorchRL's pieces: a Gaussian policy (no tanh) with a trainable
+    state-independent standard deviation, observations normalised by a running
+    mean and std (statistics updated after each update) and clipped to
+    ``+-obs_clip``, the trained reward times ``reward_scale``, GAE once per
+    batch with the advantages standardised over the batch, the value loss
+    clipped around the old values, separate actor and critic Adam optimisers
+    with their own gradient-norm clipping, one env of ``traj_length`` steps per
+    update, ``num_epochs`` passes of ``minibatch_size`` minibatches (the last,
+    short one dropped), orthogonal weights and zero biases.
+    ``docs/training.md`` lists each behaviour and where it departs from that
+    code. ``"tanh_normal"`` is this package's first PPO (the committed MuJoCo
+    results before the paper variant): a ``TanhNormal`` policy in the action
+    box, raw observations and rewards, GAE before every epoch, one Adam; run
+    it with ``num_envs=4`` to have it as it was.
+
+    ``num_epochs`` is not in Table 3 (10 is the reference code's
+    ``train_epoch``). Table 3's ``layer_num 3`` is three linear layers (two
+    hidden layers of ``hidden_dim``), ``last_activation None`` a linear output
+    layer; both networks use the same shape.
     """
 
     env: str = "hopper"
+    #: Sub-envs stepped together. The paper's PPO collects from one env.
+    num_envs: int = 1
+    #: ``"paper"`` (the reference PPO of Table 3) or ``"tanh_normal"`` (see above).
+    variant: Literal["paper", "tanh_normal"] = "paper"
     #: Steps per sub-env in one batch (Table 3 ``traj_length``: 1000, one whole
     #: episode); a batch holds ``traj_length * num_envs`` frames.
     traj_length: int = 1000
@@ -89,27 +132,37 @@ class PPOConfig(RunConfig):
     gamma: float = 0.99
     #: GAE lambda (Table 3 ``lambda``).
     lmbda: float = 0.95
-    #: PPO ratio clip (Table 3 ``max_clip``).
+    #: PPO ratio clip (Table 3 ``max_clip``); the paper variant also clips the
+    #: value around the old value by it, as the reference code does.
     clip_epsilon: float = 0.2
-    #: Entropy bonus weight (Table 3 ``entropy_coef``).
+    #: Entropy bonus weight (Table 3 ``entropy_coef``). The paper variant
+    #: weighs the mean entropy over action dimensions, as the reference code
+    #: does; ``tanh_normal`` the entropy of the whole action.
     entropy_coef: float = 1e-2
-    #: Value loss weight (Table 3 ``critic_coef``); the value loss is squared error.
+    #: Value loss weight (Table 3 ``critic_coef``). The paper variant's value
+    #: loss is ``0.5 * critic_coef`` times the squared error (the reference
+    #: code's), ``tanh_normal``'s ``critic_coef`` times it.
     critic_coef: float = 0.5
-    #: Gradient norm clipping (Table 3 ``max_grad_norm``).
+    #: Gradient norm clipping (Table 3 ``max_grad_norm``); the paper variant
+    #: clips the actor's and the critic's gradients apart.
     max_grad_norm: float = 0.5
-    #: Standardise the advantages per minibatch (``ClipPPOLoss``'s
-    #: ``normalize_advantage``; SB3 and CleanRL do by default, TorchRL does not).
-    #: Off by default: the committed MuJoCo runs were made without it
-    #: (see docs/results.md for what it changes on HalfCheetah).
+    #: tanh_normal: standardise the advantages per minibatch (``ClipPPOLoss``'s
+    #: ``normalize_advantage``). The paper variant always standardises them
+    #: over the whole batch.
     normalize_advantage: bool = False
+    #: paper: the trained reward is multiplied by this (the reference code's
+    #: ``reward / 10``).
+    reward_scale: float = 0.1
+    #: paper: normalised observations are clipped to ``[-obs_clip, obs_clip]``.
+    obs_clip: float = 5.0
     #: Hidden width (Table 3 ``hidden_dim``).
     hidden: int = 256
     #: Linear layers per network (Table 3 ``layer_num``), tanh between them.
     num_layers: int = 3
-    #: How the minibatch steps run. ``"fast"``: a fused Adam and a foreach
-    #: gradient clip over a parameter list made once; ``"reference"``: the
-    #: per-tensor Adam and ``clip_grad_norm_`` over ``loss.parameters()`` at
-    #: every step. Same results up to float rounding; ``benchmarks/training.py``
+    #: How the minibatch steps run. ``"fast"``: fused Adam and a foreach
+    #: gradient clip over parameter lists made once; ``"reference"``: the
+    #: per-tensor Adam and ``clip_grad_norm_`` over the parameters at every
+    #: step. Same results up to float rounding; ``benchmarks/training.py``
     #: times both.
     update_path: Literal["fast", "reference"] = "fast"
     #: ``torch.compile`` the loss (``ClipPPOLoss`` forward). Its compilation
@@ -150,6 +203,15 @@ def check_ppo_config(config: PPOConfig) -> None:
     for name in ("gamma", "lmbda"):
         check_number(name, getattr(config, name), high=1.0, closed="(]")
     check_bool("normalize_advantage", config.normalize_advantage)
+    check_choice("variant", config.variant, ("paper", "tanh_normal"))
+    if config.variant == "paper" and config.normalize_advantage:
+        raise ConfigError(
+            "normalize_advantage",
+            "applies to variant='tanh_normal' only (per minibatch); the paper "
+            "variant standardises the advantages over each batch.",
+        )
+    check_positive("reward_scale", config.reward_scale)
+    check_positive("obs_clip", config.obs_clip)
     check_int("hidden", config.hidden, 1)
     check_int("num_layers", config.num_layers, 1)
     check_choice("update_path", config.update_path, ("fast", "reference"))
@@ -171,27 +233,101 @@ def train_ppo(
 
 
 def _mlp(in_features: int, out_features: int, config: PPOConfig) -> MLP:
-    return MLP(
+    mlp = MLP(
         in_features=in_features,
         out_features=out_features,
         num_cells=[config.hidden] * (config.num_layers - 1),
         activation_class=nn.Tanh,
     )
+    if config.variant == "paper":  # the reference code's initialisation
+        for layer in mlp.modules():
+            if isinstance(layer, nn.Linear):
+                nn.init.orthogonal_(layer.weight)
+                nn.init.zeros_(layer.bias)
+    return mlp
+
+
+class ObservationScaler(nn.Module):
+    """``clamp((obs - mean) / (std + 1e-8), -clip, clip)``, with the mean and
+    std of TorchRL's :class:`~torchrl.envs.transforms.rnd.RunningMeanStd`.
+
+    The paper variant's observation normalisation, held by the policy and the
+    critic (the same instance), so that its statistics are checkpointed and
+    evaluated with the policy. They change only through :meth:`update` (after
+    each PPO update, with the batch's raw observations, as the reference
+    code does): collection and the update of one batch see the same ones.
+    Before any update it is the identity, clipped.
+
+    Examples:
+        >>> scaler = ObservationScaler(2, clip=5.0)
+        >>> scaler.update(torch.tensor([[0.0, 10.0], [2.0, 30.0]]))
+        >>> scaler(torch.tensor([[1.0, 20.0], [1.0, 1e6]])).round(decimals=3)
+        tensor([[0., 0.],
+                [0., 5.]])
+    """
+
+    def __init__(self, dim: int, clip: float) -> None:
+        super().__init__()
+        self.stats = RunningMeanStd(shape=(dim,))
+        self.clip = clip
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        std = self.stats.var.sqrt() + 1e-8
+        return ((observation - self.stats.mean) / std).clamp(-self.clip, self.clip)
+
+    @torch.no_grad()
+    def update(self, observations: torch.Tensor) -> None:
+        """Adds ``observations`` ``[..., dim]`` to the running statistics."""
+        self.stats.update(observations)
 
 
 def make_ppo_modules(
     config: PPOConfig, env: EnvBase
-) -> tuple[ProbabilisticActor, ValueOperator]:
-    """The actor (a ``TanhNormal`` in the action box) and the state-value critic.
+) -> tuple[ProbabilisticActor, TensorDictModuleBase]:
+    """The actor and the state-value critic of ``config.variant``.
 
     Both are MLPs of ``num_layers`` linear layers from the observation
-    (``policy_in_key(env)``); the actor's last layer gives the normal's ``loc``
-    and (through a biased softplus, ``NormalParamExtractor``) its ``scale``.
+    (``policy_in_key(env)``). ``"paper"``: the observation passes through one
+    shared :class:`ObservationScaler` (written as ``"observation_scaled"``);
+    the actor's last layer gives an ``IndependentNormal``'s ``loc``, its
+    ``scale`` is ``exp`` of a trainable vector (TorchRL's
+    ``AddStateIndependentNormalScale``, initialised at 1); actions are not
+    squashed (MuJoCo clamps the controls it applies). ``"tanh_normal"``: the
+    actor's last layer gives a ``TanhNormal``'s ``loc`` and (through a biased
+    softplus, ``NormalParamExtractor``) its ``scale``, in the action box.
     """
     in_key = policy_in_key(env)
     obs_dim = env.observation_spec[in_key].shape[-1]
     action_spec = env.action_spec_unbatched
     act_dim = action_spec.shape[-1]
+    if config.variant == "paper":
+        scaler = TensorDictModule(
+            ObservationScaler(obs_dim, config.obs_clip),
+            in_keys=[in_key],
+            out_keys=[SCALED_KEY],
+        )
+        actor_net = TensorDictSequential(
+            scaler,
+            TensorDictModule(
+                _mlp(obs_dim, act_dim, config), in_keys=[SCALED_KEY], out_keys=["loc"]
+            ),
+            TensorDictModule(
+                AddStateIndependentNormalScale(act_dim, scale_mapping="exp"),
+                in_keys=["loc"],
+                out_keys=["loc", "scale"],
+            ),
+        )
+        policy = ProbabilisticActor(
+            actor_net,
+            in_keys=["loc", "scale"],
+            spec=action_spec,
+            distribution_class=IndependentNormal,
+            return_log_prob=True,
+        )
+        value = TensorDictSequential(
+            scaler, ValueOperator(_mlp(obs_dim, 1, config), in_keys=[SCALED_KEY])
+        )
+        return policy, value
     actor_net = nn.Sequential(
         _mlp(obs_dim, 2 * act_dim, config), NormalParamExtractor()
     )
@@ -210,6 +346,35 @@ def make_ppo_modules(
     return policy, value
 
 
+#: Where the paper variant's networks read the normalised observation.
+SCALED_KEY = "observation_scaled"
+
+
+def make_ppo_loss(
+    config: PPOConfig,
+    policy: ProbabilisticActor,
+    value: TensorDictModuleBase,
+    act_dim: int,
+) -> ClipPPOLoss:
+    """``ClipPPOLoss`` with ``config``'s options (``act_dim``: the action's
+    size). The paper variant matches the reference code's losses: the value
+    clipped by ``clip_epsilon`` around the old value, ``0.5 * critic_coef``
+    times the squared error, and the entropy bonus on the mean entropy over
+    action dimensions (``ClipPPOLoss`` takes their sum)."""
+    paper = config.variant == "paper"
+    return ClipPPOLoss(
+        policy,
+        value,
+        clip_epsilon=config.clip_epsilon,
+        entropy_bonus=config.entropy_coef > 0,
+        entropy_coeff=config.entropy_coef / (act_dim if paper else 1),
+        critic_coeff=config.critic_coef * (0.5 if paper else 1.0),
+        loss_critic_type="l2",
+        normalize_advantage=config.normalize_advantage,
+        clip_value=config.clip_epsilon if paper else None,
+    )
+
+
 def build_ppo(config: PPOConfig, env: EnvBase) -> Algorithm:
     """PPO's part of the loop; for ``msee`` and ``maxrenyi`` a mixture of
     PPOs (:func:`~torchrl_maxconddiv.trainers.mixture.build_mixture`)."""
@@ -220,26 +385,19 @@ def build_ppo(config: PPOConfig, env: EnvBase) -> Algorithm:
 
 def _build_one_ppo(config: PPOConfig, env: EnvBase) -> Algorithm:
     """One PPO: actor, critic, GAE, the loss, the update on a batch."""
-    # The actor: a TanhNormal in the action box; the critic: a state value.
     policy, value = make_ppo_modules(config, env)
-
-    # Advantages, the clipped objective, the optimiser (one Adam, one lr).
+    paper = config.variant == "paper"
     advantage = GAE(
         gamma=config.gamma, lmbda=config.lmbda, value_network=value, average_gae=False
     )
-    loss_module = ClipPPOLoss(
-        policy,
-        value,
-        clip_epsilon=config.clip_epsilon,
-        entropy_bonus=config.entropy_coef > 0,
-        entropy_coeff=config.entropy_coef,
-        critic_coeff=config.critic_coef,
-        loss_critic_type="l2",
-        normalize_advantage=config.normalize_advantage,
-    )
+    act_dim = env.action_spec_unbatched.shape[-1]
+    loss_module = make_ppo_loss(config, policy, value, act_dim)
     fast = config.update_path == "fast"
-    optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.lr, fused=fast)
-    params = list(loss_module.parameters())
+    if paper:  # the actor's and the critic's parameters apart
+        groups = [list(policy.parameters()), list(value.parameters())]
+    else:
+        groups = [list(loss_module.parameters())]
+    optimizers = [torch.optim.Adam(g, lr=config.lr, fused=fast) for g in groups]
 
     def loss_of(minibatch):
         out = loss_module(minibatch)
@@ -252,49 +410,67 @@ def _build_one_ppo(config: PPOConfig, env: EnvBase) -> Algorithm:
         loss_of = torch.compile(loss_of)
 
     def clip_gradients():
-        if fast:
-            nn.utils.clip_grad_norm_(params, config.max_grad_norm, foreach=True)
-        else:
-            nn.utils.clip_grad_norm_(loss_module.parameters(), config.max_grad_norm)
+        # The actor's loss reaches only actor parameters and the critic's only
+        # critic parameters: one backward of their sum gives each group the
+        # gradient of its own loss, clipped here apart.
+        for group in groups:
+            if fast:
+                nn.utils.clip_grad_norm_(group, config.max_grad_norm, foreach=True)
+            else:
+                nn.utils.clip_grad_norm_(group, config.max_grad_norm)
 
     # Minibatches: each epoch goes once through the batch, in a random order.
     frames_per_batch = config.frames_per_batch
     buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(frames_per_batch),
-        sampler=SamplerWithoutReplacement(),
+        sampler=SamplerWithoutReplacement(drop_last=paper),
         batch_size=config.minibatch_size,
     )
+    scalers = [m for m in policy.modules() if isinstance(m, ObservationScaler)]
+
+    def minibatch_steps(logs):
+        for minibatch in buffer:
+            loss, logged = loss_of(minibatch)
+            for optimizer in optimizers:
+                optimizer.zero_grad()
+            loss.backward()
+            clip_gradients()
+            for optimizer in optimizers:
+                optimizer.step()
+            logs.append(logged)
 
     def update(batch, frames: int) -> dict[str, float]:
-        # Epochs of minibatch steps; advantages recomputed before each epoch.
         logs = []
-        for _ in range(config.num_epochs):
+        if paper:
+            # reward scale; GAE once; advantages standardised over the batch
+            reward = batch.get(("next", "reward"))
+            batch.set(("next", "reward"), reward * config.reward_scale)
             with torch.no_grad():
                 advantage(batch)
+            adv = batch.get("advantage")
+            batch.set("advantage", (adv - adv.mean()) / (adv.std() + 1e-3))
             buffer.extend(batch.reshape(-1))
-            for minibatch in buffer:
-                loss, logged = loss_of(minibatch)
-                optimizer.zero_grad()
-                loss.backward()
-                clip_gradients()
-                optimizer.step()
-                logs.append(logged)
+            for _ in range(config.num_epochs):
+                minibatch_steps(logs)
+            scalers[0].update(batch.get(policy_in_key(env)))
+        else:
+            # epochs of minibatch steps; advantages recomputed before each
+            for _ in range(config.num_epochs):
+                with torch.no_grad():
+                    advantage(batch)
+                buffer.extend(batch.reshape(-1))
+                minibatch_steps(logs)
         return {
             f"train/{key}": torch.stack([log[key] for log in logs]).mean().item()
             for key in logs[0].keys()
         }
 
-    return Algorithm(
-        policy,
-        frames_per_batch,
-        update,
-        state={
-            "policy": policy,
-            "value": value,
-            "optimizer": optimizer,
-            "buffer": buffer,
-        },
-    )
+    state = {"policy": policy, "value": value, "buffer": buffer}
+    if paper:
+        state["actor_optimizer"], state["critic_optimizer"] = optimizers
+    else:
+        state["optimizer"] = optimizers[0]
+    return Algorithm(policy, frames_per_batch, update, state=state)
 
 
 #: ClipPPOLoss outputs logged (means over the batch's minibatch steps).
