@@ -31,6 +31,7 @@ import json
 import os
 import platform
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -50,6 +51,8 @@ ENV_DIMS = {
     "Hopper": (11, 3),
     "HalfCheetah": (17, 6),
     "Ant": (29, 8),
+    # not an env: HalfCheetah's dims on a random walk (:func:`walk_transitions`)
+    "RandomWalk": (17, 6),
 }
 BATCHES = (1, 16, 64)
 WIDTHS = (50, 100, 400)
@@ -116,13 +119,17 @@ GYM_IDS = {
 }
 
 
-def env_transitions(env: str, n_envs: int, steps: int, seed: int = 0) -> torch.Tensor:
+def env_transitions(
+    env: str, n_envs: int, steps: int, seed: int = 0, walk_scale: float = 0.05
+) -> torch.Tensor:
     """Transitions (s, a, s') of the paper's env under uniform random actions.
 
     Gymnasium's default observations (the paper's Table 1 dims), rounded to two
     decimals as in the paper; ``[steps, B, 2 ds + da]`` float32, one episode per
     env (MountainCar's action is its index).
     """
+    if env == "RandomWalk":
+        return walk_transitions(n_envs, steps, seed, walk_scale)
     import gymnasium as gym
 
     env_id, kwargs = GYM_IDS[env]
@@ -140,6 +147,24 @@ def env_transitions(env: str, n_envs: int, steps: int, seed: int = 0) -> torch.T
         out.append(np.stack(rows))
         e.close()
     return torch.as_tensor(np.stack(out, 1), dtype=torch.float32)
+
+
+def walk_transitions(
+    n_envs: int, steps: int, seed: int = 0, scale: float = 0.05
+) -> torch.Tensor:
+    """Transitions of a random walk with HalfCheetah's dims: ``s' = s + scale
+    * u``, ``u`` uniform in ``[-1, 1]^17``, the action ``a = u[:6]``; rounded
+    to two decimals, as :func:`env_transitions`. With steps of the order of
+    ``sigma`` (``scale >= 0.5`` at ``sigma = 1``) each state's kernel sums are
+    dominated by its neighbours in time, so that most cross sums lose their
+    dominant term at every step and the incremental step refreshes them.
+    """
+    ds, da = ENV_DIMS["RandomWalk"]
+    gen = np.random.default_rng(seed)
+    u = gen.uniform(-1.0, 1.0, size=(steps, n_envs, ds))
+    s = np.concatenate([np.zeros((1, n_envs, ds)), np.cumsum(scale * u, 0)])
+    z = np.concatenate([s[:-1], u[..., :da], s[1:]], -1).round(2)
+    return torch.as_tensor(z, dtype=torch.float32)
 
 
 def step_tds(z: torch.Tensor, ds: int, da: int, device: str):
@@ -164,11 +189,15 @@ def bench_step_costs(
     envs=tuple(ENV_DIMS),
     widths=WIDTHS,
     batches=None,
+    walk_scale: float = 0.05,
 ) -> list[dict]:
     rows = []
     min_time = 0.1 if quick else 1.0  # per figure, over its interleaved rounds
     batches = batches or ((1, 16) if quick else BATCHES)
-    data = {env: env_transitions(env, max(batches), max(widths) + 64) for env in envs}
+    data = {
+        env: env_transitions(env, max(batches), max(widths) + 64, walk_scale=walk_scale)
+        for env in envs
+    }
     for env in envs:
         ds, da = ENV_DIMS[env]
         for width in widths:
@@ -454,21 +483,31 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--widths", nargs="+", type=int, default=list(WIDTHS))
     parser.add_argument("--batches", nargs="+", type=int, default=None)
+    parser.add_argument(
+        "--walk-scale",
+        type=float,
+        default=0.05,
+        help="RandomWalk's step size (walk_transitions)",
+    )
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     info = machine()
     print(info, flush=True)
     steps = bench_step_costs(
-        args.quick, args.device, tuple(args.envs), tuple(args.widths), args.batches
+        args.quick,
+        args.device,
+        tuple(args.envs),
+        tuple(args.widths),
+        args.batches,
+        args.walk_scale,
     )
     write_csv(steps, out / f"step_cost_{args.device}.csv")
     sections = [
         "# Benchmarks",
         "",
         "Command: `python -m benchmarks.run"
-        + (" --quick" if args.quick else "")
-        + (f" --device {args.device}" if args.device != "cpu" else "")
+        + "".join(f" {a}" for a in (sys.argv[1:] if argv is None else argv))
         + "`",
         "",
         "Machine: " + ", ".join(f"{k}={v}" for k, v in info.items()),

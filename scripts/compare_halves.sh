@@ -8,15 +8,18 @@
 # FIRST="..." SECOND="..." choose the two halves' methods; ALL="..." the
 # methods of the summary (default: both halves; name every finished method to
 # keep earlier sweeps in it); FRAMES (default 50000) and SEEDS (default
-# "0 1 2") the budget. Writes results/compare/ENV/.
+# "0 1 2") the budget; SET="k=v ..." more options of every run (--set).
+# Writes results/compare/ENV/ (OUT: another folder).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 env_name=$1
 eval_steps=$2
-out=results/compare/$env_name
+out=${OUT:-results/compare/$env_name}
 read -r -a seeds <<< "${SEEDS:-0 1 2}"
+read -r -a sets <<< "${SET:-}"
 common=(--env "$env_name" --seeds "${seeds[@]}" --frames "${FRAMES:-50000}"
-        --eval-steps "$eval_steps" --set progress_every=0 --out "$out")
+        --eval-steps "$eval_steps" --set progress_every=0 "${sets[@]/#/--set=}"
+        --out "$out")
 read -r -a first <<< "${FIRST:-maxconddiv random maxjdiv kl cmmd}"
 read -r -a second <<< "${SECOND:-re3 rise icm rnd}"
 read -r -a all <<< "${ALL:-${first[*]} ${second[*]}}"

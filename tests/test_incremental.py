@@ -525,3 +525,27 @@ def test_refresh_simulation_counts_the_kernels_refreshes(seed):
     assert kernel_rate > 2  # the walk makes the refreshes this compares
     assert sim["running_rows_per_step"] == pytest.approx(kernel_rate, rel=0.01)
     assert sim["top_rest_rows_per_step"] < sim["running_rows_per_step"]
+
+
+@pytest.mark.parametrize("scale", [0.05, 1.0])
+def test_random_walk_benchmark_data(scale):
+    """``benchmarks.run.walk_transitions``: ``(s, a, s')`` rows of one walk per
+    env, ``s' = s + scale * u`` with ``a = u[:6]`` (two decimals); and the
+    walk with steps of the order of sigma makes the kernel refresh rows at
+    most steps, the case the benchmark is for."""
+    from benchmarks.run import walk_transitions
+
+    z = walk_transitions(3, 500, seed=1, scale=scale).double()
+    assert z.shape == (500, 3, 17 + 6 + 17)
+    s, a, s2 = z[..., :17], z[..., 17:23], z[..., 23:]
+    torch.testing.assert_close(s[1:], s2[:-1], rtol=0, atol=0)  # one walk
+    step = s2 - s  # both rounded to 0.01: within 0.01 of scale * u
+    assert (a.abs() <= 1).all() and a.std() > 0.4
+    assert ((step[..., :6] - scale * a).abs() <= 0.0101 + 0.005 * scale).all()
+    assert (step.abs() <= scale + 0.0101).all()
+    stepper = inc.KernelStepper(inc.init_state(3, 400, 40))
+    refreshed = 0
+    for t in range(500):
+        stepper(z[t], 23, 1.0, 1.0)
+        refreshed += int(stepper.refreshed.sum()) if t >= 400 else 0
+    assert (refreshed / 300 > 10) == (scale == 1.0)

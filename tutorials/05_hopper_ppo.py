@@ -66,8 +66,13 @@ print("runs go to", OUT)
 # ($\sigma = 1$, $2\tau = 400$). A PPO batch is `traj_length` steps of each
 # of the `num_envs` sub-envs (Table 3: 1,000, one whole episode), each batch
 # is used for `num_epochs` passes of minibatches of `minibatch_size`; the
-# actor and critic have `num_layers` linear layers of width `hidden`. On
-# the command line this is `maxconddiv train --env hopper --frames 100000`
+# actor and critic have `num_layers` linear layers of width `hidden`. The
+# PPO itself is `variant="paper"`, the public PPO whose option names Table 3
+# uses (a Gaussian policy with a state-independent std, normalised
+# observations, the reward / 10, one env; every behaviour is listed in
+# [Training](../../training.md)); `variant="tanh_normal"` is the package's
+# first PPO. On the command line this is
+# `maxconddiv train --env hopper --frames 100000`
 # (`--set traj_length=250` and so on for the other fields).
 
 # %%
@@ -168,7 +173,7 @@ plt.show()
 # and which method comes first changes from seed to seed: two thousand
 # frames are four PPO batches, and the policies barely move from their
 # random initialisation. The result needs the full budget and several
-# seeds. In the committed sweep (`results/mujoco-250k`,
+# seeds. In the committed sweep (the `tanh_normal` PPO, `results/mujoco-250k`,
 # 252,000 frames per run, a quarter of the paper's 1,000,000) MaxCondDiv's
 # policy visited more of Hopper's grid than random at every seed: 52.7 cells
 # (76 / 32 / 50) against 19.7 (16 / 18 / 25), entropy 2.95 against 1.64
