@@ -13,9 +13,12 @@ from torchrl.collectors import Collector
 from torchrl.modules import IndependentNormal
 
 from torchrl_maxconddiv.trainers import PPOConfig, config_from_dict
-from torchrl_maxconddiv.trainers.ppo import (
+from torchrl_maxconddiv.trainers.obs_scaling import (
     SCALED_KEY,
     ObservationScaler,
+    ScaleObservation,
+)
+from torchrl_maxconddiv.trainers.ppo import (
     build_ppo,
     check_ppo_config,
     make_ppo_loss,
@@ -335,9 +338,61 @@ def test_bad_options_name_the_field():
         ("variant", "tanh"),
         ("reward_scale", 0.0),
         ("obs_clip", -1.0),
+        ("reward_obs", "normalised"),
     ):
         with pytest.raises(ConfigError, match=field):
             check_ppo_config(_config(**{field: value}))
+    for options in (
+        {"variant": "tanh_normal"},
+        {"method": "rnd"},
+        {"method": "msee"},  # its cells are on the raw observations' grid
+    ):
+        with pytest.raises(ConfigError, match="reward_obs"):
+            check_ppo_config(_config(reward_obs="scaled", **options))
+
+
+def test_the_divergence_can_see_the_scaled_observations():
+    """``reward_obs="scaled"``: the env scales the observations before the
+    reward with the statistics the networks update (one object), and the
+    reward is the float64 estimator's on the scaled observations, not on the
+    raw ones."""
+    from tests.reference import ccsd_reference
+
+    tau, sigma = 4, 1.0
+    torch.manual_seed(0)
+    config = _config(reward_obs="scaled", tau=tau, sigma=sigma)
+    env = make_train_env(config)
+    algorithm = build_ppo(config, env)
+    (env_scaler,) = [t for t in env.transform if isinstance(t, ScaleObservation)]
+    assert env_scaler.stats is _scaler(algorithm).stats
+    gen = torch.Generator().manual_seed(4)
+    dim = env.observation_spec["observation"].shape[-1]
+    _scaler(algorithm).update(0.5 + 0.3 * torch.randn(64, dim, generator=gen))
+    with torch.no_grad():
+        rollout = env.rollout(24, algorithm.policy, break_when_any_done=True)[0]
+    env.close()
+    stats = env_scaler.stats
+    std = stats.var.double().sqrt() + 1e-8
+
+    def scaled(obs):
+        return ((obs.double() - stats.mean.double()) / std).clamp(-5, 5).numpy()
+
+    s, s2 = scaled(rollout["observation"]), scaled(rollout["next", "observation"])
+    raw, raw2 = (
+        rollout[k].double().numpy() for k in ("observation", ("next", "observation"))
+    )
+    a = torch.round(rollout["action"].double(), decimals=2).numpy()  # as the env's
+    got = rollout["next", "intrinsic_reward"].double().reshape(-1).numpy()
+    width = 2 * tau
+    assert len(got) >= width + 4
+    for t in range(width - 1, len(got)):
+        w = slice(t + 1 - width, t + 1)
+        x, y = np.concatenate([s[w], a[w]], -1), s2[w]
+        expected = ccsd_reference(x[:tau], y[:tau], x[tau:], y[tau:], sigma)
+        assert got[t] == pytest.approx(expected, rel=1e-5, abs=1e-8), t
+        xr, yr = np.concatenate([raw[w], a[w]], -1), raw2[w]
+        raw_reward = ccsd_reference(xr[:tau], yr[:tau], xr[tau:], yr[tau:], sigma)
+        assert abs(raw_reward - expected) > 1e-3 * abs(expected)
 
 
 def test_runs_before_the_variant_read_back_as_tanh_normal():
@@ -345,3 +400,16 @@ def test_runs_before_the_variant_read_back_as_tanh_normal():
         {"algorithm": "ppo", "config": {"env": "hopper", "num_envs": 4}}
     )
     assert config.variant == "tanh_normal" and config.num_envs == 4
+
+
+def test_a_scaled_reward_run_resumes_exactly(tmp_path):
+    """The env's statistics are the policy's buffers: a resumed run restores
+    them in place, and the rewards after the resume are those of the whole
+    run."""
+    from tests.test_trainers import assert_same_runs, run_killed_and_resumed, tiny_ppo
+    from torchrl_maxconddiv.trainers import train
+
+    config = tiny_ppo(reward_obs="scaled", tau=4, num_envs=1, traj_length=60)
+    train(config, tmp_path / "whole")
+    run_killed_and_resumed(config, tmp_path / "resumed", kill_after=2)
+    assert_same_runs(tmp_path / "whole", tmp_path / "resumed", ("policy", "value"))

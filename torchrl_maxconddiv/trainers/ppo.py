@@ -47,7 +47,6 @@ from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import SamplerWithoutReplacement
 from torchrl.envs import EnvBase
-from torchrl.envs.transforms.rnd import RunningMeanStd
 from torchrl.modules import (
     MLP,
     IndependentNormal,
@@ -73,11 +72,15 @@ from torchrl_maxconddiv.trainers.config import (
 )
 from torchrl_maxconddiv.trainers.loop import Algorithm, train_loop
 from torchrl_maxconddiv.trainers.mixture import build_mixture
+from torchrl_maxconddiv.trainers.obs_scaling import (
+    SCALED_KEY,
+    ObservationScaler,
+    ScaleObservation,
+)
 from torchrl_maxconddiv.trainers.train_env import policy_in_key
 
 __all__ = [
-    "SCALED_KEY",
-    "ObservationScaler",
+    "SCALED_REWARD_METHODS",
     "PPOConfig",
     "build_ppo",
     "check_ppo_config",
@@ -85,6 +88,10 @@ __all__ = [
     "make_ppo_modules",
     "train_ppo",
 ]
+
+
+#: The rewards that ``reward_obs="scaled"`` can give scaled observations.
+SCALED_REWARD_METHODS = ("maxconddiv", "maxjdiv", "kl", "cmmd")
 
 
 @dataclass
@@ -155,6 +162,11 @@ class PPOConfig(RunConfig):
     reward_scale: float = 0.1
     #: paper: normalised observations are clipped to ``[-obs_clip, obs_clip]``.
     obs_clip: float = 5.0
+    #: paper: the observations the window divergence (maxconddiv, maxjdiv,
+    #: kl, cmmd) sees: ``"raw"`` (as the env gives them, rounded) or
+    #: ``"scaled"`` (the networks' scaled ones, with the same statistics; the
+    #: paper does not say which). The other rewards see the raw ones.
+    reward_obs: Literal["raw", "scaled"] = "raw"
     #: Hidden width (Table 3 ``hidden_dim``).
     hidden: int = 256
     #: Linear layers per network (Table 3 ``layer_num``), tanh between them.
@@ -212,6 +224,18 @@ def check_ppo_config(config: PPOConfig) -> None:
         )
     check_positive("reward_scale", config.reward_scale)
     check_positive("obs_clip", config.obs_clip)
+    check_choice("reward_obs", config.reward_obs, ("raw", "scaled"))
+    if config.reward_obs == "scaled":
+        if config.variant != "paper":
+            raise ConfigError(
+                "reward_obs", "'scaled' needs variant='paper' (its statistics)."
+            )
+        if config.method not in SCALED_REWARD_METHODS:
+            raise ConfigError(
+                "reward_obs",
+                f"'scaled' applies to {', '.join(SCALED_REWARD_METHODS)}, not "
+                f"{config.method!r}.",
+            )
     check_int("hidden", config.hidden, 1)
     check_int("num_layers", config.num_layers, 1)
     check_choice("update_path", config.update_path, ("fast", "reference"))
@@ -247,40 +271,6 @@ def _mlp(in_features: int, out_features: int, config: PPOConfig) -> MLP:
     return mlp
 
 
-class ObservationScaler(nn.Module):
-    """``clamp((obs - mean) / (std + 1e-8), -clip, clip)``, with the mean and
-    std of TorchRL's :class:`~torchrl.envs.transforms.rnd.RunningMeanStd`.
-
-    The paper variant's observation normalisation, held by the policy and the
-    critic (the same instance), so that its statistics are checkpointed and
-    evaluated with the policy. They change only through :meth:`update` (after
-    each PPO update, with the batch's raw observations, as the reference
-    code does): collection and the update of one batch see the same ones.
-    Before any update it is the identity, clipped.
-
-    Examples:
-        >>> scaler = ObservationScaler(2, clip=5.0)
-        >>> scaler.update(torch.tensor([[0.0, 10.0], [2.0, 30.0]]))
-        >>> scaler(torch.tensor([[1.0, 20.0], [1.0, 1e6]])).round(decimals=3)
-        tensor([[0., 0.],
-                [0., 5.]])
-    """
-
-    def __init__(self, dim: int, clip: float) -> None:
-        super().__init__()
-        self.stats = RunningMeanStd(shape=(dim,))
-        self.clip = clip
-
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        std = self.stats.var.sqrt() + 1e-8
-        return ((observation - self.stats.mean) / std).clamp(-self.clip, self.clip)
-
-    @torch.no_grad()
-    def update(self, observations: torch.Tensor) -> None:
-        """Adds ``observations`` ``[..., dim]`` to the running statistics."""
-        self.stats.update(observations)
-
-
 def make_ppo_modules(
     config: PPOConfig, env: EnvBase
 ) -> tuple[ProbabilisticActor, TensorDictModuleBase]:
@@ -302,7 +292,7 @@ def make_ppo_modules(
     act_dim = action_spec.shape[-1]
     if config.variant == "paper":
         scaler = TensorDictModule(
-            ObservationScaler(obs_dim, config.obs_clip),
+            ObservationScaler(obs_dim, config.obs_clip, _env_stats(env)),
             in_keys=[in_key],
             out_keys=[SCALED_KEY],
         )
@@ -346,10 +336,6 @@ def make_ppo_modules(
     return policy, value
 
 
-#: Where the paper variant's networks read the normalised observation.
-SCALED_KEY = "observation_scaled"
-
-
 def make_ppo_loss(
     config: PPOConfig,
     policy: ProbabilisticActor,
@@ -373,6 +359,16 @@ def make_ppo_loss(
         normalize_advantage=config.normalize_advantage,
         clip_value=config.clip_epsilon if paper else None,
     )
+
+
+def _env_stats(env: EnvBase):
+    """The statistics of the env's :class:`ScaleObservation` (``reward_obs=
+    "scaled"``), which the networks then share; ``None`` if it has none."""
+    transforms = getattr(env, "transform", None)
+    if transforms is None:
+        return None
+    found = [t.stats for t in transforms.modules() if isinstance(t, ScaleObservation)]
+    return found[0] if found else None
 
 
 def build_ppo(config: PPOConfig, env: EnvBase) -> Algorithm:

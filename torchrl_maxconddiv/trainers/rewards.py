@@ -36,6 +36,7 @@ from torchrl_maxconddiv.icm import ICMLoss, ICMModule, ICMTransform
 from torchrl_maxconddiv.knn_rewards import RE3Transform, RISETransform
 from torchrl_maxconddiv.rnd import make_rnd
 from torchrl_maxconddiv.trainers.config import METHODS, RunConfig
+from torchrl_maxconddiv.trainers.obs_scaling import SCALED_KEY
 from torchrl_maxconddiv.transforms import MaxCondDivTransform
 
 __all__ = [
@@ -154,9 +155,20 @@ def _dims(probe: EnvBase) -> tuple[int, int]:
     )
 
 
+def _window_keys(config: RunConfig) -> dict[str, Any]:
+    """The window divergences' observation key: the scaled observation with
+    the paper PPO's ``reward_obs="scaled"``
+    (:class:`~torchrl_maxconddiv.trainers.obs_scaling.ScaleObservation`)."""
+    if getattr(config, "reward_obs", "raw") == "scaled":
+        return {"observation_keys": SCALED_KEY}
+    return {}
+
+
 def _maxconddiv(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
     sigma, tau = config.ccsd()
-    transform = MaxCondDivTransform(tau, sigma, replace_reward=True, split=config.split)
+    transform = MaxCondDivTransform(
+        tau, sigma, replace_reward=True, split=config.split, **_window_keys(config)
+    )
     return IntrinsicReward(transform)
 
 
@@ -169,6 +181,7 @@ def _maxjdiv(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
         divergence="joint",
         method="exact",
         split=config.split,
+        **_window_keys(config),
     )
     return IntrinsicReward(transform)
 
@@ -176,7 +189,12 @@ def _maxjdiv(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
 def _kl(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
     sigma, tau = config.ccsd()
     transform = MaxCondDivTransform(
-        tau, sigma, replace_reward=True, divergence="kl", k=config.kl_k
+        tau,
+        sigma,
+        replace_reward=True,
+        divergence="kl",
+        k=config.kl_k,
+        **_window_keys(config),
     )
     return IntrinsicReward(transform)
 
@@ -190,6 +208,7 @@ def _cmmd(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
         divergence="cmmd",
         lam=config.cmmd_lambda,
         split=config.split,
+        **_window_keys(config),
     )
     return IntrinsicReward(transform)
 

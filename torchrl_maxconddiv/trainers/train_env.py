@@ -38,11 +38,13 @@ from torchrl.envs import (
     Transform,
     TransformedEnv,
 )
+from torchrl.envs.transforms.rnd import RunningMeanStd
 from torchrl.envs.utils import RandomPolicy
 
 from torchrl_maxconddiv._compat import gym_env_of, gym_env_state, load_gym_env_state
 from torchrl_maxconddiv.envs import env_facts, float_transforms, gym_env_args, make_env
 from torchrl_maxconddiv.trainers.config import RunConfig
+from torchrl_maxconddiv.trainers.obs_scaling import ScaleObservation
 from torchrl_maxconddiv.trainers.rewards import make_reward
 from torchrl_maxconddiv.transforms import RoundTransform
 
@@ -180,6 +182,13 @@ def make_train_env(
     if config.rounding:
         discrete = env_facts(config.env).discrete
         transforms.append(RoundTransform(2, action_keys=[] if discrete else None))
+    if getattr(config, "reward_obs", "raw") == "scaled":
+        # the window divergence reads the PPO's scaled observations; the
+        # policy's ObservationScaler shares (and updates) these statistics
+        dim = probe.observation_spec["observation"].shape[-1]
+        transforms.append(
+            ScaleObservation(RunningMeanStd(shape=(dim,)), config.obs_clip)
+        )
     transforms += [
         reward,
         RewardSum(

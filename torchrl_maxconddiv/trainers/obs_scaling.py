@@ -1,0 +1,108 @@
+"""The paper PPO's observation scaling, for its networks and, optionally, for
+the intrinsic reward.
+
+One :class:`~torchrl.envs.transforms.rnd.RunningMeanStd` (TorchRL's, the one
+``RNDTransform`` uses) holds the statistics; observations become
+``clamp((obs - mean) / (std + 1e-8), -clip, clip)``, the reference code's
+(``seolhokim/Mujoco-Pytorch``). :class:`ObservationScaler` is the module the
+policy and the critic read through (its statistics are the policy's buffers:
+checkpointed and evaluated with it); :class:`ScaleObservation` is the env
+transform that writes the same values into the rollout, before the intrinsic
+reward, when the reward is to see scaled observations
+(``PPOConfig.reward_obs="scaled"``). Both read one statistics object, so they
+never disagree.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.data import Unbounded
+from torchrl.envs import Transform
+from torchrl.envs.transforms.rnd import RunningMeanStd
+
+__all__ = ["SCALED_KEY", "ObservationScaler", "ScaleObservation", "scale_observation"]
+
+#: Where the scaled observation is written.
+SCALED_KEY = "observation_scaled"
+
+
+def scale_observation(
+    observation: torch.Tensor, stats: RunningMeanStd, clip: float
+) -> torch.Tensor:
+    """``clamp((observation - mean) / (std + 1e-8), -clip, clip)``."""
+    std = stats.var.sqrt() + 1e-8
+    return ((observation - stats.mean) / std).clamp(-clip, clip)
+
+
+class ObservationScaler(nn.Module):
+    """:func:`scale_observation` as a module, on its own statistics or on
+    ``stats`` (shared with a :class:`ScaleObservation` of the env).
+
+    The statistics change only through :meth:`update` (the paper PPO calls
+    it after each update, with the batch's raw observations, as the
+    reference code does): the collection and the update of one batch see the
+    same ones. Before any update it is the identity, clipped.
+
+    Examples:
+        >>> scaler = ObservationScaler(2, clip=5.0)
+        >>> scaler.update(torch.tensor([[0.0, 10.0], [2.0, 30.0]]))
+        >>> scaler(torch.tensor([[1.0, 20.0], [1.0, 1e6]])).round(decimals=3)
+        tensor([[0., 0.],
+                [0., 5.]])
+    """
+
+    def __init__(
+        self, dim: int, clip: float, stats: RunningMeanStd | None = None
+    ) -> None:
+        super().__init__()
+        self.stats = RunningMeanStd(shape=(dim,)) if stats is None else stats
+        self.clip = clip
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return scale_observation(observation, self.stats, self.clip)
+
+    @torch.no_grad()
+    def update(self, observations: torch.Tensor) -> None:
+        """Adds ``observations`` ``[..., dim]`` to the running statistics."""
+        self.stats.update(observations)
+
+
+class ScaleObservation(Transform):
+    """Writes :func:`scale_observation` of ``in_key`` as ``out_key`` (root and
+    ``"next"``), with statistics it does not update itself.
+
+    Args:
+        stats (RunningMeanStd): the statistics, shared with the policy's
+            :class:`ObservationScaler` (which updates them).
+        clip (float): the clip of the scaled values.
+        in_key, out_key: the raw and the scaled observation
+            (``"observation"``, :data:`SCALED_KEY`).
+    """
+
+    def __init__(
+        self,
+        stats: RunningMeanStd,
+        clip: float,
+        in_key: str = "observation",
+        out_key: str = SCALED_KEY,
+    ) -> None:
+        super().__init__(in_keys=[in_key], out_keys=[out_key])
+        self.stats = stats
+        self.clip = clip
+
+    def _apply_transform(self, observation: torch.Tensor) -> torch.Tensor:
+        return scale_observation(observation, self.stats, self.clip)
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec):
+        spec = observation_spec[self.in_keys[0]]
+        observation_spec[self.out_keys[0]] = Unbounded(
+            shape=spec.shape, dtype=spec.dtype, device=spec.device
+        )
+        return observation_spec
