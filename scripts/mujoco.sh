@@ -14,7 +14,10 @@
 # STREAM=ppo or STREAM=random runs only that method, SEEDS="1 2" only those
 # seeds, ENVS="halfcheetah ant" only those envs (sweeps side by side; never two
 # on the same runs); EXTRA="--set normalize_advantage=true" is passed to the
-# PPO runs' `train` (e.g. with OUT=results/mujoco-normadv-80k).
+# PPO runs' `train` (e.g. with OUT=results/mujoco-normadv-80k). The PPO is
+# the one the committed sweeps used, PPO_OPTS (default "--set
+# variant=tanh_normal --set num_envs=4"); PPO_OPTS="" gives PPOConfig's
+# default, the paper's PPO.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${OUT:-results/mujoco}
@@ -22,7 +25,7 @@ frames=${FRAMES:-32000}
 stream=${STREAM:-all}
 seeds=${SEEDS:-0 1 2}
 envs=${ENVS:-hopper halfcheetah ant}
-extra=${EXTRA:-}
+extra="${PPO_OPTS---set variant=tanh_normal --set num_envs=4} ${EXTRA:-}"
 mkdir -p "$out"
 for seed in $seeds; do
   for env in $envs; do
