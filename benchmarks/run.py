@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import itertools
 import json
 import os
 import platform
@@ -194,15 +195,22 @@ def bench_step_costs(
     rows = []
     min_time = 0.1 if quick else 1.0  # per figure, over its interleaved rounds
     batches = batches or ((1, 16) if quick else BATCHES)
+    # Timed steps replay the transitions after the first window, in a cycle:
+    # 64 of an env's (a replayed window holds repeats, which a cheap step
+    # replays many times), 8,000 of the random walk's (cheap to make; no
+    # repeats within a window at the rates measured here).
+    extra = {env: 8_000 if env == "RandomWalk" else 64 for env in envs}
     data = {
-        env: env_transitions(env, max(batches), max(widths) + 64, walk_scale=walk_scale)
+        env: env_transitions(
+            env, max(batches), max(widths) + extra[env], walk_scale=walk_scale
+        )
         for env in envs
     }
     for env in envs:
         ds, da = ENV_DIMS[env]
         for width in widths:
             for b in batches:
-                z = data[env][: width + 64, :b].to(device)
+                z = data[env][: width + extra[env], :b].to(device)
                 x_dim = ds + da
                 w = z[-width:].transpose(0, 1)  # [B, W, d], the last full window
                 half = width // 2
@@ -229,7 +237,7 @@ def bench_step_costs(
                     zd = z.double()
                     for t in range(width):
                         state, _ = inc.step(state, zd[t], x_dim, 1.0, 1.0, inplace=True)
-                    steps = iter(list(zd[width:]) * 100_000)
+                    steps = itertools.cycle(list(zd[width:]))
 
                     def inc_step(
                         state=state, steps=steps, backend=backend, x_dim=x_dim
@@ -258,7 +266,7 @@ def bench_step_costs(
                     ).to(device)
                     for root, nxt in tds[:width]:
                         transform._step(root, nxt)
-                    cursor = iter(tds[width:] * 100_000)
+                    cursor = itertools.cycle(tds[width:])
 
                     def transform_step(transform=transform, cursor=cursor):
                         root, nxt = next(cursor)

@@ -24,7 +24,7 @@ from numbers import Real
 import torch
 from torch import Tensor
 
-__all__ = ["ccsd", "joint_csd", "log_gaussian_kernel", "logsumexp"]
+__all__ = ["ccsd", "joint_csd", "kernel_share", "log_gaussian_kernel", "logsumexp"]
 
 # exp() of arguments below about -708 (float64) underflows, and on common CPUs an
 # underflowing exp is much slower per element than a normal one.
@@ -66,6 +66,33 @@ def log_gaussian_kernel(a: Tensor, b: Tensor, sigma: float) -> Tensor:
     # Beyond ~1e19 sigma (float32) the square overflows to -inf, and -inf - -inf
     # would give NaN downstream: floor at a finite value (exp of it is 0 anyway).
     return log_k.clamp_min(torch.finfo(log_k.dtype).min / 64)
+
+
+def kernel_share(x: Tensor, sigma: float, threshold: float = 1e-3) -> Tensor:
+    """The share of off-diagonal Gaussian kernel entries above ``threshold``.
+
+    For samples ``x`` ``[..., n, d]`` (``n >= 2``): the fraction of the
+    ``n (n - 1)`` pairs ``i != j`` with ``exp(-||x_i - x_j||^2 / (2 sigma^2))
+    > threshold``, per leading index. It says which regime a window is in:
+    near 0, every sample is isolated at this ``sigma`` (each kernel sum is its
+    own diagonal term, and the CS estimators degrade to nearest-neighbour
+    distances); near 1, the kernel barely tells samples apart.
+
+    Examples:
+        >>> x = torch.tensor([[0.0], [0.1], [10.0]])
+        >>> kernel_share(x, sigma=1.0)  # only the pair (0, 0.1) is close
+        tensor(0.3333)
+    """
+    if x.shape[-2] < 2:
+        raise ValueError(
+            f"kernel_share needs n >= 2 samples, got shape {tuple(x.shape)}."
+        )
+    if not 0.0 < threshold < 1.0:
+        raise ValueError(f"threshold must lie in (0, 1), got {threshold!r}.")
+    n = x.shape[-2]
+    close = log_gaussian_kernel(x, x, sigma) > math.log(threshold)
+    off = close.sum((-2, -1)) - n  # the diagonal entries are exp(0) = 1
+    return off.to(x.dtype if x.is_floating_point() else torch.float32) / (n * (n - 1))
 
 
 def logsumexp(values: Tensor, dim: int = -1, mask: Tensor | None = None) -> Tensor:

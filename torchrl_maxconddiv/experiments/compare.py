@@ -72,6 +72,7 @@ METRICS = (
     "train_visited_cells",
     "us_per_frame",
     "reward_nonfinite_count",
+    "kernel_share",
 )
 
 

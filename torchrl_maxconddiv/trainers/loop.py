@@ -165,7 +165,7 @@ def _loop(config, run, build, checkpoint, stop_after_batches):
     logger = make_logger(config, run)
     stats = TrainStats(config.env)
     state_holders = dict(algorithm.state)
-    if reward.loss is not None:
+    if reward.loss is not None or reward.regime is not None:
         state_holders["reward"] = reward
     scale = RunningRewardStd() if config.reward_norm == "std" else None
     if scale is not None:
@@ -273,6 +273,8 @@ def restore_training(
     train_seconds)``.
     """
     for name, module in modules.items():
+        if name == "reward" and name not in checkpoint:
+            continue  # a kernel reward's checkpoint from before its regime sums
         module.load_state_dict(checkpoint[name])
     restore_collector(collector, env, checkpoint["collector"])
     restore_logger(logger, checkpoint["logger"], run)

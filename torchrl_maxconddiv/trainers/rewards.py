@@ -32,6 +32,7 @@ from torchrl.objectives import LossModule
 
 from torchrl_maxconddiv.cell_rewards import CellRewardTransform
 from torchrl_maxconddiv.envs import env_facts
+from torchrl_maxconddiv.functional import kernel_share
 from torchrl_maxconddiv.icm import ICMLoss, ICMModule, ICMTransform
 from torchrl_maxconddiv.knn_rewards import RE3Transform, RISETransform
 from torchrl_maxconddiv.rnd import make_rnd
@@ -42,10 +43,51 @@ from torchrl_maxconddiv.transforms import MaxCondDivTransform
 __all__ = [
     "REWARDS",
     "IntrinsicReward",
+    "KernelRegime",
     "RunningRewardStd",
     "make_reward",
     "register_method",
 ]
+
+
+class KernelRegime:
+    """The share of non-negligible kernel entries in the windows a run trains
+    on (:func:`~torchrl_maxconddiv.functional.kernel_share` of ``x = (s_t,
+    a_t)`` at the reward's ``sigma``): per batch, over each sub-env's last
+    ``width`` transitions of the batch (the action as collected), and its mean
+    over the run's batches (``kernel_share`` in ``metrics.json``).
+
+    Near 0 every sample of a window is isolated at this ``sigma`` and the
+    divergence degrades to nearest-neighbour distances.
+    """
+
+    def __init__(self, observation_key: str, sigma: float, width: int) -> None:
+        self.observation_key, self.sigma, self.width = observation_key, sigma, width
+        self.total, self.count = 0.0, 0
+
+    def __call__(self, batch: TensorDictBase) -> float | None:
+        """The batch's share (``None`` for a batch of fewer than 2 steps per env)."""
+        x = torch.cat(
+            [batch.get(self.observation_key), batch.get("action")], -1
+        ).double()
+        x = x.reshape(-1, *x.shape[-2:]) if x.dim() > 2 else x[None]
+        x = x[:, -self.width :]
+        if x.shape[1] < 2:
+            return None
+        share = float(kernel_share(x, self.sigma).mean())
+        self.total += share
+        self.count += 1
+        return share
+
+    @property
+    def mean(self) -> float | None:
+        return self.total / self.count if self.count else None
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"total": self.total, "count": self.count}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.total, self.count = float(state["total"]), int(state["count"])
 
 
 @dataclass
@@ -58,23 +100,32 @@ class IntrinsicReward:
         loss (LossModule, optional): trains the reward's networks on collected
             batches; its ``loss_*`` outputs are summed. ``None``: nothing learns.
         optimizer (torch.optim.Optimizer, optional): ``loss``'s own Adam.
+        regime (KernelRegime, optional): the kernel rewards' diagnostic
+            (``train/kernel_share``).
     """
 
     transform: Transform
     loss: LossModule | None = None
     optimizer: torch.optim.Optimizer | None = None
+    regime: KernelRegime | None = None
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
-        """One gradient step of ``loss`` on the batch (flattened); its metrics."""
+        """One gradient step of ``loss`` on the batch (flattened); its metrics
+        (and the kernel regime's share, for kernel rewards)."""
+        metrics = {}
+        if self.regime is not None:
+            share = self.regime(batch)
+            if share is not None:
+                metrics["train/kernel_share"] = share
         if self.loss is None:
-            return {}
+            return metrics
         out = self.loss(batch.reshape(-1))
         losses = {k: out[k] for k in out.keys() if k.startswith("loss")}
         total = sum(losses.values())
         self.optimizer.zero_grad()
         total.backward()
         self.optimizer.step()
-        metrics = {f"train/reward_{k}": v.item() for k, v in losses.items()}
+        metrics.update({f"train/reward_{k}": v.item() for k, v in losses.items()})
         metrics["train/reward_loss"] = total.item()
         return metrics
 
@@ -84,21 +135,27 @@ class IntrinsicReward:
         k-NN KL's, ``--method kl``; 0 for the other window divergences), for
         rewards that count them."""
         count = getattr(self.transform, "nonfinite_count", None)
-        return {} if count is None else {"reward_nonfinite_count": int(count)}
+        counts = {} if count is None else {"reward_nonfinite_count": int(count)}
+        if self.regime is not None and self.regime.mean is not None:
+            counts["kernel_share"] = self.regime.mean
+        return counts
 
     def state_dict(self) -> dict[str, Any]:
-        """The loss's parameters and the optimiser's state (empty without loss)."""
-        if self.loss is None:
-            return {}
-        return {
-            "loss": self.loss.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-        }
+        """The loss's parameters and the optimiser's state, the regime's sums."""
+        state = {}
+        if self.loss is not None:
+            state["loss"] = self.loss.state_dict()
+            state["optimizer"] = self.optimizer.state_dict()
+        if self.regime is not None:
+            state["regime"] = self.regime.state_dict()
+        return state
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         if self.loss is not None:
             self.loss.load_state_dict(state["loss"])
             self.optimizer.load_state_dict(state["optimizer"])
+        if self.regime is not None and "regime" in state:  # (older checkpoints)
+            self.regime.load_state_dict(state["regime"])
 
 
 class RunningRewardStd:
@@ -164,12 +221,18 @@ def _window_keys(config: RunConfig) -> dict[str, Any]:
     return {}
 
 
+def _regime(config: RunConfig) -> KernelRegime:
+    sigma, tau = config.ccsd()
+    key = _window_keys(config).get("observation_keys", "observation")
+    return KernelRegime(key, sigma, 2 * tau)
+
+
 def _maxconddiv(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
     sigma, tau = config.ccsd()
     transform = MaxCondDivTransform(
         tau, sigma, replace_reward=True, split=config.split, **_window_keys(config)
     )
-    return IntrinsicReward(transform)
+    return IntrinsicReward(transform, regime=_regime(config))
 
 
 def _maxjdiv(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
@@ -183,7 +246,7 @@ def _maxjdiv(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
         split=config.split,
         **_window_keys(config),
     )
-    return IntrinsicReward(transform)
+    return IntrinsicReward(transform, regime=_regime(config))
 
 
 def _kl(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
@@ -210,7 +273,7 @@ def _cmmd(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
         split=config.split,
         **_window_keys(config),
     )
-    return IntrinsicReward(transform)
+    return IntrinsicReward(transform, regime=_regime(config))
 
 
 def _knn_options(config: RunConfig) -> dict[str, Any]:
