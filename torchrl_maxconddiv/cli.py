@@ -1,12 +1,13 @@
-"""The ``maxconddiv`` command line: train, compare, evaluate, thought-experiment,
-plot.
+"""The ``maxconddiv`` command line: train, compare, sweep, evaluate,
+thought-experiment, plot.
 
 ``maxconddiv train --env mountaincar`` trains the paper's agent on MaxCondDiv's
 reward (DQN for MountainCar and the maze, PPO for MuJoCo) into a run folder;
 ``--method`` trains the same agent on another intrinsic reward (``maxjdiv``,
 ``kl``, ``cmmd``, ``re3``, ``rise``, ``icm``, ``rnd``), and ``--method random``
 runs the random baseline with the same budget and evaluation. ``maxconddiv
-compare`` trains several methods at several seeds and summarises them.
+compare`` trains several methods at several seeds and summarises them;
+``maxconddiv sweep`` one kernel reward over a grid of ``sigma`` x ``2 tau``.
 ``maxconddiv <command> --help`` lists each command's options, and
 ``docs/training.md`` describes the run folder.
 
@@ -33,7 +34,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from torchrl_maxconddiv.envs import ENV_NAMES, env_facts
 from torchrl_maxconddiv.evaluation import TASK_METRICS
-from torchrl_maxconddiv.experiments import compare, thought_experiment
+from torchrl_maxconddiv.experiments import compare, sweep, thought_experiment
 from torchrl_maxconddiv.trainers import (
     METHODS,
     ConfigError,
@@ -260,6 +261,61 @@ def _parser() -> _Parser:
         "--quiet", action="store_true", help="no per-run progress output"
     )
 
+    sweep_p = commands.add_parser(
+        "sweep",
+        help="one kernel reward over a grid of sigma x 2 tau (Fig. 15)",
+        description="Train --method at every --sigmas x --widths (2 tau) and "
+        "--seeds on --env (each point a compare folder DIR/sigma<s>-2tau<w>), "
+        "then write DIR/sweep.{json,csv,md,png}: per point the mean visited "
+        "cells with a bootstrap 95%% interval and the share of non-negligible "
+        "kernel entries. Run it again to continue an interrupted sweep.",
+    )
+    sweep_p.add_argument("--env", choices=ENV_NAMES, required=True)
+    sweep_p.add_argument(
+        "--method",
+        choices=sweep.KERNEL_METHODS,
+        default="maxconddiv",
+        help="the kernel reward (default maxconddiv)",
+    )
+    sweep_p.add_argument(
+        "--sigmas", nargs="+", type=float, required=True, metavar="SIGMA"
+    )
+    sweep_p.add_argument(
+        "--widths",
+        nargs="+",
+        type=_int_at_least(2),
+        required=True,
+        metavar="2TAU",
+        help="windows 2 tau (even)",
+    )
+    sweep_p.add_argument(
+        "--seeds",
+        nargs="+",
+        type=_int_at_least(0),
+        default=[0, 1, 2],
+        metavar="S",
+        help="seeds (default 0 1 2)",
+    )
+    sweep_p.add_argument("--frames", type=_int_at_least(1), default=None, metavar="N")
+    sweep_p.add_argument(
+        "--eval-steps",
+        type=_int_at_least(1),
+        default=None,
+        metavar="N",
+        help="steps of each run's final evaluation (default 10000)",
+    )
+    sweep_p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any other config field of the runs (not sigma, tau)",
+    )
+    sweep_p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    sweep_p.add_argument(
+        "--quiet", action="store_true", help="no per-run progress output"
+    )
+
     eval_p = commands.add_parser(
         "evaluate",
         help="evaluate a run's policy again",
@@ -343,6 +399,7 @@ def main(argv: list[str] | None = None) -> int:
         command = {
             "train": _train,
             "compare": _compare,
+            "sweep": _sweep,
             "evaluate": _evaluate,
             "plot": _plot,
         }[args.command]
@@ -499,14 +556,18 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _compare(args: argparse.Namespace) -> int:
-    classes = list(dict.fromkeys(config_class(args.env, m) for m in args.methods))
+def _run_options(
+    command: str, args: argparse.Namespace, methods, reserved=()
+) -> dict[str, Any]:
+    """The run options of ``compare`` / ``sweep``: the budget flags and each
+    ``--set KEY=VALUE`` (parsed as the field of a config class that has it)."""
+    classes = list(dict.fromkeys(config_class(args.env, m) for m in methods))
     options: dict[str, Any] = {}
     if args.frames is not None:
         options["frames"] = args.frames
     if args.eval_steps is not None:
         options["eval_steps"] = args.eval_steps
-    if args.eval_every is not None:
+    if getattr(args, "eval_every", None) is not None:
         options["checkpoint_every"] = args.eval_every
         options["checkpoint_eval_steps"] = 10_000
     if args.quiet:
@@ -516,15 +577,49 @@ def _compare(args: argparse.Namespace) -> int:
         key = key.strip()
         owners = [c for c in classes if key in {f.name for f in dataclasses.fields(c)}]
         if not sep:
-            _fail("compare", f"argument --set: expected KEY=VALUE, got {pair!r}")
+            _fail(command, f"argument --set: expected KEY=VALUE, got {pair!r}")
         if not owners:
-            _fail("compare", f"argument --set: {key!r} is not an option of any run")
+            _fail(command, f"argument --set: {key!r} is not an option of any run")
         if key in ("env", "method", "seed", "frames", "eval_steps"):
-            _fail("compare", f"argument --set: {key!r} has its own option")
+            _fail(command, f"argument --set: {key!r} has its own option")
+        if key in reserved:
+            _fail(command, f"argument --set: {key!r} is what {command} varies")
         try:
             options[key] = _parse_value(owners[0], key, text.strip())
         except ValueError as exc:
-            _fail("compare", f"argument --set {key}: {exc}, got {text!r}")
+            _fail(command, f"argument --set {key}: {exc}, got {text!r}")
+    return options
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    options = _run_options("sweep", args, [args.method], reserved=("sigma", "tau"))
+    try:
+        sweep.sweep(
+            args.env,
+            args.sigmas,
+            args.widths,
+            args.seeds,
+            args.out,
+            method=args.method,
+            options=options,
+            progress=None if args.quiet else print,
+        )
+    except ConfigError as exc:
+        _fail("sweep", f"argument {_option_name(exc.field)}: {exc.reason}")
+    except ValueError as exc:
+        _fail("sweep", str(exc))
+    except KeyboardInterrupt:
+        print(
+            f"{PROG} sweep: interrupted; run the same command again to continue",
+            file=sys.stderr,
+        )
+        return 130
+    print((Path(args.out) / "sweep.md").read_text(), end="")
+    return 0
+
+
+def _compare(args: argparse.Namespace) -> int:
+    options = _run_options("compare", args, args.methods)
     try:
         summary = compare.compare(
             args.env,

@@ -7,7 +7,9 @@ Each experiment lives in its own module with a ``main(argv)`` entry point, run a
   thought experiment of Section 4.1 (Fig. 2, the "fireworks").
 
 :mod:`torchrl_maxconddiv.experiments.compare` (every method at every seed on
-one env, and its summary) runs as ``maxconddiv compare``.
+one env, and its summary) runs as ``maxconddiv compare``;
+:mod:`torchrl_maxconddiv.experiments.sweep` (one kernel reward over a grid of
+``sigma`` x ``2 tau``, the paper's Fig. 15) as ``maxconddiv sweep``.
 
 Modules are not imported here, so that ``python -m`` runs them without a
 double-import warning.

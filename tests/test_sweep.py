@@ -1,0 +1,132 @@
+"""``maxconddiv sweep``: the grid of compare folders, resume, summary, errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from torchrl_maxconddiv.cli import main
+from torchrl_maxconddiv.experiments import compare as compare_module
+from torchrl_maxconddiv.experiments import sweep as sweep_module
+from torchrl_maxconddiv.experiments.sweep import point_folder, sweep
+
+TINY = dict(
+    frames=100,
+    num_envs=2,
+    frames_per_batch=50,
+    init_random_frames=50,
+    eval_steps=50,
+    checkpoint_eval_steps=0,
+    progress_every=0,
+)
+
+
+def test_each_point_is_a_compare_run_with_its_sigma_and_tau(tmp_path):
+    summary = sweep(
+        "maze", [0.3, 2.0], [6, 10], [0, 1], tmp_path, options=TINY, progress=None
+    )
+    assert [(p["sigma"], p["2tau"]) for p in summary["points"]] == [
+        (0.3, 6),
+        (0.3, 10),
+        (2.0, 6),
+        (2.0, 10),
+    ]
+    for point in summary["points"]:
+        folder = point_folder(tmp_path, point["sigma"], point["2tau"])
+        own = json.loads((folder / "summary.json").read_text())["per_method"][
+            "maxconddiv"
+        ]
+        assert point["visited_cells"] == own["visited_cells"]["mean"]
+        assert point["kernel_share"] == own["kernel_share"]["mean"]
+        for seed in (0, 1):
+            config = json.loads(
+                (folder / "runs" / f"maxconddiv-seed{seed}" / "config.json").read_text()
+            )
+            assert config["config"]["sigma"] == point["sigma"]
+            assert 2 * config["config"]["tau"] == point["2tau"]
+    shares = {(p["sigma"], p["2tau"]): p["kernel_share"] for p in summary["points"]}
+    assert shares[(0.3, 6)] < shares[(2.0, 6)]  # a wider kernel sees more neighbours
+    for name in ("sweep.json", "sweep.csv", "sweep.md", "sweep.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    table = (tmp_path / "sweep.md").read_text()
+    assert "| 0.3 |" in table and "| 2 |" in table
+
+
+def test_a_second_call_reads_finished_points(tmp_path, monkeypatch):
+    sweep("maze", [1.0], [6], [0], tmp_path, options=TINY, progress=None)
+    calls = []
+    monkeypatch.setattr(compare_module, "train", lambda *a, **k: calls.append(a))
+    again = sweep("maze", [1.0], [6], [0], tmp_path, options=TINY, progress=None)
+    assert calls == [] and again["points"][0]["visited_cells"] is not None
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(method="rnd"), "kernel reward"),
+        (dict(sigmas=[0.0]), "sigmas"),
+        (dict(widths=[5]), "widths"),
+        (dict(widths=[6, 6]), "repeat"),
+        (dict(options={"tau": 3}), "set by sweep"),
+    ],
+)
+def test_bad_input_names_it(tmp_path, kwargs, match):
+    args = dict(env="maze", sigmas=[1.0], widths=[6], seeds=[0], out=tmp_path)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        sweep(**args, progress=None)
+    assert not any(tmp_path.iterdir())  # nothing trained
+
+
+def test_the_command_line(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    code = main(
+        [
+            "sweep",
+            "--env",
+            "maze",
+            "--sigmas",
+            "1",
+            "--widths",
+            "6",
+            "--seeds",
+            "0",
+            "--frames",
+            "100",
+            "--eval-steps",
+            "50",
+            "--quiet",
+            "--out",
+            str(out),
+            "--set",
+            "num_envs=2",
+            "--set",
+            "frames_per_batch=50",
+            "--set",
+            "init_random_frames=50",
+            "--set",
+            "checkpoint_eval_steps=0",
+        ]
+    )
+    assert code == 0 and "Sweep of maxconddiv on maze" in capsys.readouterr().out
+    assert (
+        main(
+            [
+                "sweep",
+                "--env",
+                "maze",
+                "--sigmas",
+                "1",
+                "--widths",
+                "6",
+                "--out",
+                str(out),
+                "--set",
+                "tau=3",
+            ]
+        )
+        == 2
+    )
+    assert "varies" in capsys.readouterr().err
+    assert sweep_module.KERNEL_METHODS == ("maxconddiv", "maxjdiv", "cmmd")

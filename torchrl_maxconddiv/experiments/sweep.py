@@ -1,0 +1,236 @@
+"""``maxconddiv sweep``: one kernel reward over a grid of ``sigma`` x ``2 tau``
+(the paper's Fig. 15), resumable, with one table and one heatmap.
+
+Each grid point is a :func:`~torchrl_maxconddiv.experiments.compare.compare`
+of the one method at every seed in ``<out>/sigma<s>-2tau<w>/`` (``sigma`` and
+``tau = w // 2`` set in its options), so a killed sweep continues where it
+stopped and a finished point is read, not rerun. Then :func:`summarize_sweep`
+writes ``sweep.json``, ``sweep.csv`` and ``sweep.md`` (per point: the mean
+over seeds of the visited cells with its bootstrap 95 % interval, the
+entropy, and the share of non-negligible kernel entries ``kernel_share``,
+which says whether the windows were in the kernel's working regime) and
+``sweep.png`` (the mean visited cells on the grid).
+
+Examples:
+    >>> import tempfile
+    >>> with tempfile.TemporaryDirectory() as out:
+    ...     summary = sweep(
+    ...         "maze", [0.1, 1.0], [10], [0], out,
+    ...         options=dict(frames=100, num_envs=2, frames_per_batch=50,
+    ...                      init_random_frames=50, eval_steps=50,
+    ...                      checkpoint_eval_steps=0, progress_every=0),
+    ...         progress=None,
+    ...     )
+    >>> [(p["sigma"], p["2tau"]) for p in summary["points"]]
+    [(0.1, 10), (1.0, 10)]
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from torchrl_maxconddiv.experiments.compare import compare
+from torchrl_maxconddiv.trainers.run_folder import atomic_write
+
+__all__ = ["KERNEL_METHODS", "point_folder", "summarize_sweep", "sweep"]
+
+#: The methods whose reward has a kernel width and a window to sweep.
+KERNEL_METHODS = ("maxconddiv", "maxjdiv", "cmmd")
+#: The per-point metrics of the sweep's table (each a mean over seeds).
+SWEPT = ("visited_cells", "entropy", "kernel_share")
+
+
+def point_folder(out: str | os.PathLike, sigma: float, width: int) -> Path:
+    """The ``compare`` folder of one grid point."""
+    return Path(out) / f"sigma{sigma:g}-2tau{width}"
+
+
+def sweep(
+    env: str,
+    sigmas: Sequence[float],
+    widths: Sequence[int],
+    seeds: Sequence[int],
+    out: str | os.PathLike,
+    *,
+    method: str = "maxconddiv",
+    options: Mapping[str, Any] | None = None,
+    progress: Callable[[str], None] | None = print,
+) -> dict[str, Any]:
+    """Runs ``method`` at every ``sigma`` x ``2 tau`` (``widths``) and seed.
+
+    Args:
+        env (str): an env name of :func:`~torchrl_maxconddiv.envs.make_env`.
+        sigmas (sequence of float): kernel widths, ``> 0``.
+        widths (sequence of int): windows ``2 tau``, even, ``>= 2``.
+        seeds (sequence of int): the seeds of every point.
+        out (path): the sweep folder.
+
+    Keyword Args:
+        method (str): one of :data:`KERNEL_METHODS`. Defaults to
+            ``"maxconddiv"``.
+        options (mapping, optional): config fields for every run, as
+            ``compare``'s (``sigma`` and ``tau`` are the sweep's own).
+        progress (callable, optional): one line per grid point and per run.
+
+    Returns:
+        the summary (also ``<out>/sweep.json``).
+    """
+    if method not in KERNEL_METHODS:
+        raise ValueError(
+            f"method: sweep varies a kernel reward ({', '.join(KERNEL_METHODS)}), "
+            f"got {method!r}."
+        )
+    if not sigmas or not widths:
+        raise ValueError("sweep needs at least one sigma and one width.")
+    for sigma in sigmas:
+        if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
+            raise ValueError(
+                f"sigmas: each must be a finite number > 0, got {sigma!r}."
+            )
+    for width in widths:
+        if not (isinstance(width, int) and width >= 2 and width % 2 == 0):
+            raise ValueError(
+                f"widths: each 2 tau must be an even integer >= 2, got {width!r}."
+            )
+    if len(set(sigmas)) != len(sigmas) or len(set(widths)) != len(widths):
+        raise ValueError(f"sigmas and widths must not repeat: {sigmas}, {widths}.")
+    options = dict(options or {})
+    for key in ("sigma", "tau"):
+        if key in options:
+            raise ValueError(f"options: {key!r} is set by sweep itself.")
+    say = progress or (lambda line: None)
+    points = [(float(s), int(w)) for s in sigmas for w in widths]
+    for i, (sigma, width) in enumerate(points, 1):
+        say(f"[point {i}/{len(points)}] sigma {sigma:g}, 2 tau {width}")
+        compare(
+            env,
+            [method],
+            seeds,
+            point_folder(out, sigma, width),
+            options={**options, "sigma": sigma, "tau": width // 2},
+            progress=progress,
+        )
+    return summarize_sweep(out, env=env, method=method, points=points, seeds=seeds)
+
+
+def summarize_sweep(
+    out: str | os.PathLike,
+    *,
+    env: str,
+    method: str,
+    points: Sequence[tuple[float, int]],
+    seeds: Sequence[int],
+) -> dict[str, Any]:
+    """Reads every point's ``summary.json`` and writes the sweep's files."""
+    out = Path(out)
+    rows = []
+    for sigma, width in points:
+        summary = json.loads(
+            (point_folder(out, sigma, width) / "summary.json").read_text()
+        )
+        stats = summary["per_method"][method]
+        row: dict[str, Any] = {"sigma": sigma, "2tau": width}
+        for key in SWEPT:
+            if key in stats:
+                row[key] = stats[key]["mean"]
+                row[f"{key}_ci95"] = stats[key]["ci95"]
+            else:
+                row[key], row[f"{key}_ci95"] = None, None
+        rows.append(row)
+    result = {"env": env, "method": method, "seeds": list(seeds), "points": rows}
+    atomic_write(
+        out / "sweep.json",
+        lambda tmp: Path(tmp).write_text(json.dumps(result, indent=2) + "\n"),
+    )
+    atomic_write(out / "sweep.csv", lambda tmp: _write_csv(tmp, rows))
+    atomic_write(out / "sweep.md", lambda tmp: Path(tmp).write_text(_markdown(result)))
+    result["figure"] = _figure(out, rows)
+    return result
+
+
+def _write_csv(path, rows) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(
+            [
+                "sigma",
+                "2tau",
+                *[f"{k}_{p}" for k in SWEPT for p in ("mean", "ci_low", "ci_high")],
+            ]
+        )
+        for row in rows:
+            cells = [row["sigma"], row["2tau"]]
+            for key in SWEPT:
+                ci = row[f"{key}_ci95"] or [None, None]
+                cells += [row[key], *ci]
+            writer.writerow(["" if c is None else c for c in cells])
+
+
+def _fmt(value) -> str:
+    return "-" if value is None else f"{value:.3g}"
+
+
+def _markdown(result: Mapping[str, Any]) -> str:
+    rows = result["points"]
+    sigmas = sorted({r["sigma"] for r in rows})
+    widths = sorted({r["2tau"] for r in rows})
+    at = {(r["sigma"], r["2tau"]): r for r in rows}
+    lines = [
+        f"# Sweep of {result['method']} on {result['env']}",
+        "",
+        f"Seeds: {', '.join(map(str, result['seeds']))}. Each cell: mean visited "
+        "cells over seeds [bootstrap 95 % interval]; kernel share (the share of "
+        "off-diagonal kernel entries above 1e-3 in the training windows) below.",
+        "",
+        "| sigma \\ 2 tau | " + " | ".join(map(str, widths)) + " |",
+        "|---|" + "---|" * len(widths),
+    ]
+    for sigma in sigmas:
+        cells = []
+        for width in widths:
+            r = at.get((sigma, width))
+            if r is None or r["visited_cells"] is None:
+                cells.append("-")
+                continue
+            low, high = r["visited_cells_ci95"]
+            cells.append(
+                f"{_fmt(r['visited_cells'])} [{_fmt(low)}, {_fmt(high)}]"
+                f"<br>share {_fmt(r['kernel_share'])}"
+            )
+        lines.append(f"| {sigma:g} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n\n![sweep.png](sweep.png)\n"
+
+
+def _figure(out: Path, rows) -> str:
+    from matplotlib.figure import Figure
+
+    sigmas = sorted({r["sigma"] for r in rows})
+    widths = sorted({r["2tau"] for r in rows})
+    grid = np.full((len(sigmas), len(widths)), np.nan)
+    for r in rows:
+        if r["visited_cells"] is not None:
+            grid[sigmas.index(r["sigma"]), widths.index(r["2tau"])] = r["visited_cells"]
+    fig = Figure(figsize=(1.2 * len(widths) + 2.5, 0.8 * len(sigmas) + 2))
+    ax = fig.subplots()
+    image = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
+    ax.set_xticks(range(len(widths)), [str(w) for w in widths])
+    ax.set_yticks(range(len(sigmas)), [f"{s:g}" for s in sigmas])
+    ax.set(xlabel="2 tau", ylabel="sigma", title="visited cells (mean over seeds)")
+    for i in range(len(sigmas)):
+        for j in range(len(widths)):
+            if np.isfinite(grid[i, j]):
+                ax.text(j, i, f"{grid[i, j]:.0f}", ha="center", va="center", color="w")
+    fig.colorbar(image, ax=ax)
+    path = out / "sweep.png"
+    atomic_write(
+        path, lambda tmp: fig.savefig(tmp, format="png", dpi=100, bbox_inches="tight")
+    )
+    return path.name
