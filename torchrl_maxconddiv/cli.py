@@ -216,7 +216,7 @@ def _parser() -> _Parser:
         description="Train every --methods at every --seeds on --env with the "
         "same options (runs in DIR/runs/<method>-seed<S>), then write "
         "DIR/summary.{json,csv,md}: per method and metric the mean over seeds "
-        "with a bootstrap 95%% interval, and the difference to random. Run it "
+        "with a bootstrap 95 % interval, and the difference to random. Run it "
         "again to continue an interrupted comparison: finished runs are read, "
         "unfinished ones resume.",
     )
@@ -224,42 +224,7 @@ def _parser() -> _Parser:
     compare_p.add_argument(
         "--methods", nargs="+", choices=METHODS, required=True, metavar="METHOD"
     )
-    compare_p.add_argument(
-        "--seeds",
-        nargs="+",
-        type=_int_at_least(0),
-        default=[0, 1, 2],
-        metavar="S",
-        help="seeds (default 0 1 2)",
-    )
-    compare_p.add_argument("--frames", type=_int_at_least(1), default=None, metavar="N")
-    compare_p.add_argument(
-        "--eval-steps",
-        type=_int_at_least(1),
-        default=None,
-        metavar="N",
-        help="steps of each run's final evaluation (default 10000)",
-    )
-    compare_p.add_argument(
-        "--eval-every",
-        type=_int_at_least(1),
-        default=None,
-        metavar="M",
-        help="the paper's Fig. 5 protocol: a checkpoint every M frames, each "
-        "with a 10,000-step evaluation of the policy (curves.png; "
-        "--set checkpoint_eval_steps=... changes its length)",
-    )
-    compare_p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="any other config field, for every run that has it",
-    )
-    compare_p.add_argument("--out", type=Path, required=True, metavar="DIR")
-    compare_p.add_argument(
-        "--quiet", action="store_true", help="no per-run progress output"
-    )
+    _add_run_options(compare_p, "for every run that has it", eval_every=True)
 
     sweep_p = commands.add_parser(
         "sweep",
@@ -267,7 +232,7 @@ def _parser() -> _Parser:
         description="Train --method at every --sigmas x --widths (2 tau) and "
         "--seeds on --env (each point a compare folder DIR/sigma<s>-2tau<w>), "
         "then write DIR/sweep.{json,csv,md,png}: per point the mean visited "
-        "cells with a bootstrap 95%% interval and the share of non-negligible "
+        "cells with a bootstrap 95 % interval and the share of non-negligible "
         "kernel entries. Run it again to continue an interrupted sweep.",
     )
     sweep_p.add_argument("--env", choices=ENV_NAMES, required=True)
@@ -288,33 +253,7 @@ def _parser() -> _Parser:
         metavar="2TAU",
         help="windows 2 tau (even)",
     )
-    sweep_p.add_argument(
-        "--seeds",
-        nargs="+",
-        type=_int_at_least(0),
-        default=[0, 1, 2],
-        metavar="S",
-        help="seeds (default 0 1 2)",
-    )
-    sweep_p.add_argument("--frames", type=_int_at_least(1), default=None, metavar="N")
-    sweep_p.add_argument(
-        "--eval-steps",
-        type=_int_at_least(1),
-        default=None,
-        metavar="N",
-        help="steps of each run's final evaluation (default 10000)",
-    )
-    sweep_p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="any other config field of the runs (not sigma, tau)",
-    )
-    sweep_p.add_argument("--out", type=Path, required=True, metavar="DIR")
-    sweep_p.add_argument(
-        "--quiet", action="store_true", help="no per-run progress output"
-    )
+    _add_run_options(sweep_p, "of the runs (not sigma, tau)")
 
     eval_p = commands.add_parser(
         "evaluate",
@@ -386,6 +325,49 @@ def _parser() -> _Parser:
         help="output folder (default: the first RUN's figures/)",
     )
     return parser
+
+
+def _add_run_options(
+    parser: argparse.ArgumentParser, set_help: str, *, eval_every: bool = False
+) -> None:
+    """The options ``compare`` and ``sweep`` share: seeds, budget, --set, out."""
+    parser.add_argument(
+        "--seeds",
+        nargs="+",
+        type=_int_at_least(0),
+        default=[0, 1, 2],
+        metavar="S",
+        help="seeds (default 0 1 2)",
+    )
+    parser.add_argument("--frames", type=_int_at_least(1), default=None, metavar="N")
+    parser.add_argument(
+        "--eval-steps",
+        type=_int_at_least(1),
+        default=None,
+        metavar="N",
+        help="steps of each run's final evaluation (default 10000)",
+    )
+    if eval_every:
+        parser.add_argument(
+            "--eval-every",
+            type=_int_at_least(1),
+            default=None,
+            metavar="M",
+            help="the paper's Fig. 5 protocol: a checkpoint every M frames, each "
+            "with a 10,000-step evaluation of the policy (curves.png; "
+            "--set checkpoint_eval_steps=... changes its length)",
+        )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=f"any other config field, {set_help}",
+    )
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR")
+    parser.add_argument(
+        "--quiet", action="store_true", help="no per-run progress output"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
