@@ -575,8 +575,9 @@ def _run_options(
 
 def _sweep(args: argparse.Namespace) -> int:
     options = _run_options("sweep", args, [args.method], reserved=("sigma", "tau"))
-    try:
-        sweep.sweep(
+    return _run_experiment(
+        "sweep",
+        lambda progress: sweep.sweep(
             args.env,
             args.sigmas,
             args.widths,
@@ -584,45 +585,47 @@ def _sweep(args: argparse.Namespace) -> int:
             args.out,
             method=args.method,
             options=options,
-            progress=None if args.quiet else print,
-        )
-    except ConfigError as exc:
-        _fail("sweep", f"argument {_option_name(exc.field)}: {exc.reason}")
-    except ValueError as exc:
-        _fail("sweep", str(exc))
-    except KeyboardInterrupt:
-        print(
-            f"{PROG} sweep: interrupted; run the same command again to continue",
-            file=sys.stderr,
-        )
-        return 130
-    print((Path(args.out) / "sweep.md").read_text(), end="")
-    return 0
+            progress=progress,
+        ),
+        Path(args.out) / "sweep.md",
+        args.quiet,
+    )
 
 
 def _compare(args: argparse.Namespace) -> int:
     options = _run_options("compare", args, args.methods)
-    try:
-        summary = compare.compare(
+    return _run_experiment(
+        "compare",
+        lambda progress: compare.compare(
             args.env,
             args.methods,
             args.seeds,
             args.out,
             options=options,
-            progress=None if args.quiet else print,
-        )
+            progress=progress,
+        ),
+        Path(args.out) / "summary.md",
+        args.quiet,
+    )
+
+
+def _run_experiment(command: str, run, table: Path, quiet: bool) -> int:
+    """Runs ``run(progress)`` (a compare or a sweep), turning bad options into
+    one-line errors and an interrupt into exit code 130; prints ``table``."""
+    try:
+        result = run(None if quiet else print)
     except ConfigError as exc:
-        _fail("compare", f"argument {_option_name(exc.field)}: {exc.reason}")
+        _fail(command, f"argument {_option_name(exc.field)}: {exc.reason}")
     except ValueError as exc:
-        _fail("compare", str(exc))
+        _fail(command, str(exc))
     except KeyboardInterrupt:
         print(
-            f"{PROG} compare: interrupted; run the same command again to continue",
+            f"{PROG} {command}: interrupted; run the same command again to continue",
             file=sys.stderr,
         )
         return 130
-    print((Path(args.out) / "summary.md").read_text(), end="")
-    return 0 if summary else 1
+    print(table.read_text(), end="")
+    return 0 if result else 1
 
 
 def _saved_config(folder: RunFolder) -> RunConfig:
