@@ -95,3 +95,21 @@ def test_a_maxconddiv_run_reports_its_kernel_share(tmp_path):
     assert metrics["kernel_share"] == pytest.approx(float(np.mean(shares)), rel=1e-9)
     rnd = train(tiny_dqn(method="rnd"), tmp_path / "rnd")  # not a kernel reward
     assert "kernel_share" not in rnd
+
+
+@pytest.mark.parametrize("method", ["maxconddiv", "maxjdiv", "cmmd"])
+def test_the_regime_sees_what_the_reward_sees(method):
+    """Its sigma, its whole window 2 tau, its observation key (the scaled one
+    with the paper PPO's ``reward_obs="scaled"``)."""
+    from torchrl_maxconddiv.trainers import PPOConfig
+    from torchrl_maxconddiv.trainers.rewards import make_reward
+    from torchrl_maxconddiv.trainers.train_env import make_probe_env
+
+    for reward_obs, key in (("raw", "observation"), ("scaled", "observation_scaled")):
+        config = PPOConfig(method=method, tau=6, sigma=0.7, reward_obs=reward_obs)
+        probe = make_probe_env(config)
+        reward = make_reward(config, probe)
+        probe.close()
+        regime = reward.regime
+        assert (regime.observation_key, regime.sigma, regime.width) == (key, 0.7, 12)
+        assert reward.transform.observation_keys == [key]

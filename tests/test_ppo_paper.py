@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import IndependentNormal
 
 from torchrl_maxconddiv.trainers import PPOConfig, config_from_dict
@@ -178,30 +179,46 @@ def test_the_networks_read_the_clipped_normalised_observation(collected):
     torch.testing.assert_close(value(td.clone())[SCALED_KEY], out[SCALED_KEY])
 
 
-def test_the_policy_is_a_gaussian_with_a_state_independent_trainable_std(collected):
-    _, batch, algorithm = collected
+def test_the_policy_is_a_gaussian_with_a_state_independent_trainable_std():
+    from tensordict.nn import AddStateIndependentNormalScale
+
+    _, batch, algorithm = _batch_and_algorithm()
+    policy = algorithm.policy
     td = batch[:4].clone().reshape(-1)
     td["observation"] = torch.randn(td["observation"].shape)
-    dist = algorithm.policy.get_dist(td)
+    dist = policy.get_dist(td)
     assert isinstance(dist, IndependentNormal)  # no tanh
     scale = dist.base_dist.scale
     assert torch.equal(scale, scale[:1].expand_as(scale))  # the same for every state
-    names = [
-        n for n, p in algorithm.policy.named_parameters() if p.shape == scale[0].shape
+    (module,) = [
+        m for m in policy.modules() if isinstance(m, AddStateIndependentNormalScale)
     ]
-    assert names, "the std is no parameter of the policy"
-    # a Gaussian reaches outside the action box (MuJoCo clamps the controls)
-    wide = td.clone()
-    for _, p in algorithm.policy.named_parameters():
-        if p.shape == scale[0].shape and p.dim() == 1:
-            with torch.no_grad():
-                p.add_(3.0)
-    actions = algorithm.policy(wide)["action"]
-    assert (actions.abs() > 1).any()
+    (log_std,) = list(module.parameters())
+    assert any(
+        p is log_std
+        for p in algorithm.state["actor_optimizer"].param_groups[0]["params"]
+    )
+    torch.testing.assert_close(scale[0], torch.ones_like(scale[0]))  # std 1 at start
+    # a Gaussian reaches outside the action box (MuJoCo clamps the controls):
+    # with the std alone raised to 3 and loc unchanged
+    loc = dist.base_dist.loc.detach()
+    assert (loc.abs() < 1).any()
     with torch.no_grad():
-        for _, p in algorithm.policy.named_parameters():
-            if p.shape == scale[0].shape and p.dim() == 1:
-                p.sub_(3.0)
+        log_std.fill_(math.log(3.0))
+    try:
+        wide = policy.get_dist(td.clone())
+        torch.testing.assert_close(wide.base_dist.loc, loc)
+        torch.testing.assert_close(wide.base_dist.scale, torch.full_like(scale, 3.0))
+        torch.manual_seed(7)
+        with set_exploration_type(ExplorationType.RANDOM):  # as collectors do
+            action = policy(td.clone())["action"]
+        assert ((action.abs() > 1) & (loc.abs() < 1)).any()  # not squashed
+    finally:
+        with torch.no_grad():
+            log_std.zero_()
+    # it trains: one update moves it
+    algorithm.update(batch, frames=FRAMES)
+    assert (log_std.detach().abs() > 1e-6).any()
 
 
 def test_losses_are_the_reference_codes(collected):

@@ -221,10 +221,11 @@ def _window_keys(config: RunConfig) -> dict[str, Any]:
     return {}
 
 
-def _regime(config: RunConfig) -> KernelRegime:
-    sigma, tau = config.ccsd()
-    key = _window_keys(config).get("observation_keys", "observation")
-    return KernelRegime(key, sigma, 2 * tau)
+def _regime(transform: MaxCondDivTransform) -> KernelRegime:
+    """The kernel regime of what ``transform`` sees: its observation, its
+    sigma, its window."""
+    (key,) = transform.observation_keys
+    return KernelRegime(key, transform.sigma, 2 * transform.tau)
 
 
 def _maxconddiv(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
@@ -232,7 +233,7 @@ def _maxconddiv(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
     transform = MaxCondDivTransform(
         tau, sigma, replace_reward=True, split=config.split, **_window_keys(config)
     )
-    return IntrinsicReward(transform, regime=_regime(config))
+    return IntrinsicReward(transform, regime=_regime(transform))
 
 
 def _maxjdiv(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
@@ -246,7 +247,7 @@ def _maxjdiv(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
         split=config.split,
         **_window_keys(config),
     )
-    return IntrinsicReward(transform, regime=_regime(config))
+    return IntrinsicReward(transform, regime=_regime(transform))
 
 
 def _kl(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
@@ -273,7 +274,7 @@ def _cmmd(config: RunConfig, probe: EnvBase) -> IntrinsicReward:
         split=config.split,
         **_window_keys(config),
     )
-    return IntrinsicReward(transform, regime=_regime(config))
+    return IntrinsicReward(transform, regime=_regime(transform))
 
 
 def _knn_options(config: RunConfig) -> dict[str, Any]:
