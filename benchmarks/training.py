@@ -11,6 +11,8 @@ alternation, each run in a fresh process, ``--repeats`` times each:
 - ``before``: the package as it was at ``--before`` (default
   :data:`BEFORE`, the last commit before this work), extracted from git into a
   temporary folder and imported from there;
+- ``serial_env``: the package now with ``env_backend="serial"`` (each sub-env
+  a ``GymEnv`` of a ``SerialEnv``, the layout before the vector backend);
 - ``reference_update``: the package now with ``update_path="reference"``
   (TorchRL's pieces called per step as before), to tell the update's share
   from the rest (the env layout, the kernel's threads);
@@ -36,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import dataclasses
 import json
 import logging
 import os
@@ -59,9 +62,14 @@ CASES = {
         "DQNConfig",
         dict(env="mountaincar", frames=4000, init_random_frames=500),
     ),
-    "ppo_halfcheetah": ("PPOConfig", dict(env="halfcheetah", frames=8000)),
+    # the PPO of the issue (4 envs, tanh-Normal); ``variant`` is set where the
+    # package has it (the code before had only this PPO)
+    "ppo_halfcheetah": (
+        "PPOConfig",
+        dict(env="halfcheetah", frames=8000, variant="tanh_normal"),
+    ),
 }
-VARIANTS = ("before", "reference_update", "fast")
+VARIANTS = ("before", "reference_update", "serial_env", "fast")
 
 #: (label, file suffix, function name) whose cumulative time is reported.
 PARTS = (
@@ -83,12 +91,17 @@ def make_config(name: str, variant: str):
     import torchrl_maxconddiv.trainers as trainers
 
     cls, options = CASES[name]
+    cls = getattr(trainers, cls)
     options = {**options, **QUIET, "checkpoint_every": 10**9}
+    fields = {f.name for f in dataclasses.fields(cls)}
+    options = {k: v for k, v in options.items() if k in fields}
     if variant == "reference_update":
         options["update_path"] = "reference"
+    if variant == "serial_env":
+        options["env_backend"] = "serial"
     if variant == "fast_compiled":
         options["compile"] = True
-    return getattr(trainers, cls)(**options)
+    return cls(**options)
 
 
 def _one(name: str, variant: str, folder: str) -> None:
@@ -184,17 +197,19 @@ def markdown(result: dict) -> str:
         "",
         "Frames/s, best of the runs (each in a fresh process, in alternation).",
         "`before`: the package at the commit above; `reference_update`: the",
-        'package now with `update_path="reference"`; `fast`: the package now.',
+        'package now with `update_path="reference"`; `serial_env`: the package',
+        'now with `env_backend="serial"`; `fast`: the package now.',
         "",
-        "| loop | frames per run | before | reference_update | fast | fast / before |",
-        "| --- | ---: | ---: | ---: | ---: | ---: |",
+        "| loop | frames per run | before | reference_update | serial_env | fast "
+        "| fast / before |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for name, case in result["cases"].items():
         best = case["best_fps"]
         lines.append(
             f"| {name} | {case['frames']} | {best['before']:.0f} | "
-            f"{best['reference_update']:.0f} | {best['fast']:.0f} | "
-            f"{case['speedup']:.2f}x |"
+            f"{best['reference_update']:.0f} | {best.get('serial_env', 0):.0f} | "
+            f"{best['fast']:.0f} | {case['speedup']:.2f}x |"
         )
     for name, case in result["cases"].items():
         if "fast_compiled" in case["best_fps"]:

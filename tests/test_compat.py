@@ -86,3 +86,13 @@ class TestExactResumeNames:
         assert any((a != first[0]).any() for a in first[1:])  # it moves
         for a, b in zip(first, again, strict=True):
             assert (a == b).all()
+
+
+def test_next_seed_is_the_seed_set_seed_returns():
+    """``next_seed`` is the seed ``EnvBase.set_seed`` hands the next sub-env."""
+    from torchrl.envs import GymEnv
+
+    env = GymEnv("MountainCar-v0")
+    for seed in (0, 7, 12345):
+        assert _compat.next_seed(seed) == env.set_seed(seed) != seed
+    env.close()

@@ -18,6 +18,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
+from torchrl._utils import seed_generator
 from torchrl.envs.transforms import RNDTransform
 from torchrl.envs.transforms.utils import _get_reset
 
@@ -28,6 +29,7 @@ __all__ = [
     "gym_env_of",
     "gym_env_state",
     "load_gym_env_state",
+    "next_seed",
     "rnd_init_statistics",
     "set_collector_carrier",
     "set_entry",
@@ -84,6 +86,13 @@ def collector_carrier(collector: Any) -> TensorDictBase:
 def set_collector_carrier(collector: Any, carrier: TensorDictBase) -> None:
     """Puts back :func:`collector_carrier` (``Collector._carrier``)."""
     collector._carrier = carrier
+
+
+def next_seed(seed: int) -> int:
+    """The seed ``EnvBase.set_seed(seed)`` returns for the next env of a batch
+    (``torchrl._utils.seed_generator``): ``SerialEnv`` seeds sub-env ``i + 1``
+    with it."""
+    return seed_generator(seed)
 
 
 def gym_env_of(env: Any) -> gym.Env:

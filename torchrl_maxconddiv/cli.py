@@ -155,9 +155,10 @@ def _parser() -> _Parser:
     )
     train_p.add_argument(
         "--backend",
-        choices=("serial", "parallel"),
+        choices=("vector", "serial", "parallel"),
         default=None,
-        help="SerialEnv (default; faster on few cores) or ParallelEnv",
+        help="vector (default: one gymnasium SyncVectorEnv, the fastest on few "
+        "cores), serial (SerialEnv of GymEnv) or parallel (ParallelEnv)",
     )
     train_p.add_argument(
         "--seed",

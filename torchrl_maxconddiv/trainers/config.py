@@ -139,10 +139,14 @@ class RunConfig:
     frames: int = 20_000
     #: Sub-envs stepped together (``frames_per_batch`` counts all of them).
     num_envs: int = 4
-    #: ``"serial"`` (:class:`~torchrl.envs.SerialEnv`, one process: faster on 2
-    #: cores) or ``"parallel"`` (:class:`~torchrl.envs.ParallelEnv`, one process
-    #: per sub-env). Both resume exactly (see ``docs/training.md``).
-    env_backend: Literal["serial", "parallel"] = "serial"
+    #: How the sub-envs are stepped: ``"vector"`` (one gymnasium
+    #: ``SyncVectorEnv`` in one ``GymWrapper``: one TorchRL step for the batch,
+    #: the fastest on few cores), ``"serial"`` (:class:`~torchrl.envs.SerialEnv`
+    #: of ``GymEnv``, one TorchRL step per sub-env) or ``"parallel"``
+    #: (:class:`~torchrl.envs.ParallelEnv`, one process per sub-env). The same
+    #: seeds give the same episodes on all three; all resume exactly (see
+    #: ``docs/training.md``).
+    env_backend: Literal["vector", "serial", "parallel"] = "vector"
     #: Seeds torch, numpy, ``random`` and the envs: sub-env 0 gets ``seed``,
     #: sub-env ``i + 1`` the seed TorchRL's ``set_seed`` chain derives from
     #: sub-env ``i``'s (``torchrl._utils.seed_generator``, not ``seed + i``);
@@ -269,7 +273,7 @@ def check_config(config: RunConfig) -> None:
     check_choice("env", config.env, ENV_NAMES)
     check_int("frames", config.frames, 1)
     check_int("num_envs", config.num_envs, 1)
-    check_choice("env_backend", config.env_backend, ("serial", "parallel"))
+    check_choice("env_backend", config.env_backend, ("vector", "serial", "parallel"))
     check_int("seed", config.seed, 0)
     check_choice("method", config.method, METHODS)
     if config.tau is not None:

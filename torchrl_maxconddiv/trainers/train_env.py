@@ -4,7 +4,8 @@ evaluation env.
 The training env (:func:`make_train_env`) is one batched env::
 
     TransformedEnv(
-        SerialEnv | ParallelEnv(num_envs, ResumableEnv(name)),  # make_env's GymEnv
+        ResumableVectorEnv(name, num_envs)  # make_env's gymnasium envs, or
+        | SerialEnv | ParallelEnv(num_envs, ResumableEnv(name)),  # its GymEnvs
         Compose([DoubleToFloat], RoundTransform(2),
                 <the intrinsic reward, replace_reward=True>,
                 RewardSum, StepCounter, ObservationNorm),
@@ -46,6 +47,7 @@ from torchrl_maxconddiv.envs import env_facts, float_transforms, gym_env_args, m
 from torchrl_maxconddiv.trainers.config import RunConfig
 from torchrl_maxconddiv.trainers.obs_scaling import ScaleObservation
 from torchrl_maxconddiv.trainers.rewards import make_reward
+from torchrl_maxconddiv.trainers.vector_env import ResumableVectorEnv
 from torchrl_maxconddiv.transforms import RoundTransform
 
 __all__ = [
@@ -171,7 +173,9 @@ def make_train_env(
     """
     factory = functools.partial(ResumableEnv, config.env)
     per_env = [{"index": i} for i in range(config.num_envs)]
-    if config.env_backend == "parallel":
+    if config.env_backend == "vector":
+        batched = ResumableVectorEnv(config.env, config.num_envs)
+    elif config.env_backend == "parallel":
         batched = ParallelEnv(config.num_envs, factory, create_env_kwargs=per_env)
     else:
         batched = SerialEnv(config.num_envs, factory, create_env_kwargs=per_env)
