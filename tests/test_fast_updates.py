@@ -185,8 +185,20 @@ def ppo_batch_and_algorithms(**options):
     return batch, algorithms
 
 
-def test_fast_ppo_updates_follow_the_reference_path():
-    batch, algorithms = ppo_batch_and_algorithms()
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"variant": "paper"},
+        {"variant": "tanh_normal"},
+        {"variant": "tanh_normal", "normalize_advantage": True, "entropy_coef": 0.0},
+    ],
+    ids=["paper", "tanh_normal", "tanh_normal-normalized"],
+)
+def test_fast_ppo_updates_follow_the_reference_path(options):
+    """Two epochs of minibatch steps on the fast path (the loss on tensors,
+    fused Adam) and on ClipPPOLoss's: the same logged losses and the same
+    parameters after."""
+    batch, algorithms = ppo_batch_and_algorithms(**options)
     results = {}
     for path, algorithm in algorithms.items():
         torch.manual_seed(5)  # minibatch order and the entropy's samples
@@ -210,6 +222,83 @@ def test_fast_ppo_updates_follow_the_reference_path():
         )
     torch.testing.assert_close(fast_params, ref_params, rtol=1e-4, atol=1e-6)
     torch.manual_seed(0)
-    initial = ppo_batch_and_algorithms()[1]["fast"].policy.parameters()
+    initial = ppo_batch_and_algorithms(**options)[1]["fast"].policy.parameters()
     initial = torch.cat([p.detach().flatten() for p in initial])
     assert (fast_params[: initial.numel()] - initial).abs().max() > 1e-4  # it learned
+
+
+@pytest.mark.parametrize("variant", ["paper", "tanh_normal"])
+def test_fast_ppo_loss_is_clipppoloss_term_by_term(variant):
+    """After the networks moved away from the ones that collected the batch
+    (ratios and values outside the clip ranges), the tensor loss gives
+    ClipPPOLoss's every term and the same gradients."""
+    from torchrl.collectors import Collector
+    from torchrl.objectives.value import GAE
+
+    from torchrl_maxconddiv.trainers import PPOConfig
+    from torchrl_maxconddiv.trainers.ppo import (
+        fast_ppo_loss,
+        make_ppo_loss,
+        make_ppo_modules,
+    )
+    from torchrl_maxconddiv.trainers.train_env import policy_in_key
+
+    torch.manual_seed(0)
+    config = PPOConfig(env="hopper", num_envs=2, hidden=16, variant=variant)
+    env = make_train_env(config)
+    policy, value = make_ppo_modules(config, env)
+    loss_module = make_ppo_loss(config, policy, value, 3)
+    collector = Collector(
+        env, policy, frames_per_batch=64, total_frames=64,
+        auto_register_policy_transforms=False,
+    )  # fmt: skip
+    batch = next(iter(collector)).reshape(-1)
+    collector.shutdown()
+    with torch.no_grad():
+        GAE(gamma=0.99, lmbda=0.95, value_network=value, average_gae=False)(batch)
+        for p in loss_module.parameters():  # move away from the old policy
+            p.add_(0.05 * torch.randn_like(p))
+        # targets away from the old values: the clipped value's error is then
+        # sometimes the larger one, the one the clipped loss keeps
+        old = batch["state_value"]
+        batch["value_target"] = old + 0.5 * torch.randn_like(old)
+    fast = fast_ppo_loss(config, policy, value, loss_module, policy_in_key(env))
+    params = list(loss_module.parameters())
+    results = []
+    for compute in ("reference", "fast"):
+        torch.manual_seed(1)  # the tanh-Normal entropy's draw
+        if compute == "reference":
+            out = loss_module(batch.clone())
+            terms = [k for k in out.keys() if k.startswith("loss_")]
+            loss = sum(out[k] for k in terms)
+            logged = {k: out[k].detach() for k in _PPO_LOGGED if k in out.keys()}
+        else:
+            loss, logged = fast(batch.clone())
+        grads = torch.autograd.grad(loss, params, allow_unused=True)
+        grads = [
+            torch.zeros_like(p) if g is None else g
+            for p, g in zip(params, grads, strict=True)
+        ]
+        results.append((loss.detach(), logged, torch.cat([g.flatten() for g in grads])))
+    (ref_loss, ref_logged, ref_grad), (loss, logged, grad) = results
+    assert 0.05 < ref_logged["clip_fraction"] < 0.95  # the clip is exercised
+    assert set(logged) == set(ref_logged)
+    for key in ref_logged:
+        torch.testing.assert_close(logged[key], ref_logged[key], rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(loss, ref_loss, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(grad, ref_grad, rtol=1e-4, atol=1e-6)
+    if variant == "paper":  # the value clip changes the critic's loss here
+        new = value(batch.clone())["state_value"].detach()
+        unclipped = (batch["value_target"] - new).pow(2).mean()
+        unclipped = 0.5 * config.critic_coef * unclipped
+        assert (ref_logged["loss_critic"] - unclipped).abs() > 1e-3 * unclipped
+
+
+_PPO_LOGGED = (
+    "loss_objective",
+    "loss_critic",
+    "loss_entropy",
+    "entropy",
+    "kl_approx",
+    "clip_fraction",
+)

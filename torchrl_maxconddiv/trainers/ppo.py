@@ -54,6 +54,7 @@ from torchrl.modules import (
     TanhNormal,
     ValueOperator,
 )
+from torchrl.modules.distributions.utils import sample_and_log_prob
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
@@ -84,6 +85,7 @@ __all__ = [
     "PPOConfig",
     "build_ppo",
     "check_ppo_config",
+    "fast_ppo_loss",
     "make_ppo_loss",
     "make_ppo_modules",
     "train_ppo",
@@ -171,11 +173,14 @@ class PPOConfig(RunConfig):
     hidden: int = 256
     #: Linear layers per network (Table 3 ``layer_num``), tanh between them.
     num_layers: int = 3
-    #: How the minibatch steps run. ``"fast"``: fused Adam and a foreach
-    #: gradient clip over parameter lists made once; ``"reference"``: the
+    #: How the minibatch steps run. ``"fast"``: ``ClipPPOLoss``'s loss
+    #: computed on the minibatch's tensors by the same networks
+    #: (:func:`fast_ppo_loss`; with ``normalize_advantage`` the loss module
+    #: itself), a fused Adam and a foreach gradient clip over parameter lists
+    #: made once; ``"reference"``: ``ClipPPOLoss`` on the minibatch, the
     #: per-tensor Adam and ``clip_grad_norm_`` over the parameters at every
-    #: step. Same results up to float rounding; ``benchmarks/training.py``
-    #: times both.
+    #: step. Same results up to float rounding
+    #: (``tests/test_fast_updates.py``); ``benchmarks/training.py`` times both.
     update_path: Literal["fast", "reference"] = "fast"
     #: ``torch.compile`` the loss (``ClipPPOLoss`` forward). Its compilation
     #: takes tens of seconds on a CPU and pays back only over long runs (see
@@ -402,6 +407,9 @@ def _build_one_ppo(config: PPOConfig, env: EnvBase) -> Algorithm:
             loss = loss + out["loss_entropy"]
         return loss, out.select(*_LOGGED, strict=False).detach()
 
+    if fast and not config.normalize_advantage:
+        loss_of = fast_ppo_loss(config, policy, value, loss_module, policy_in_key(env))
+
     if config.compile:
         loss_of = torch.compile(loss_of)
 
@@ -467,6 +475,116 @@ def _build_one_ppo(config: PPOConfig, env: EnvBase) -> Algorithm:
     else:
         state["optimizer"] = optimizers[0]
     return Algorithm(policy, frames_per_batch, update, state=state)
+
+
+def _tensor_networks(config: PPOConfig, policy, value):
+    """``(dist_of, value_of)``: the actor's distribution and the critic's value
+    of a ``[B, obs]`` tensor, through the modules (and parameters) of
+    :func:`make_ppo_modules`' ``policy`` and ``value``, without tensordicts."""
+    head = policy.module[-1]  # the probabilistic module: class and kwargs
+    dist_class, dist_kwargs = head.distribution_class, dict(head.distribution_kwargs)
+    if config.variant == "paper":
+        scaler, mlp, scale = (m.module for m in policy.module[0].module)
+        critic = value.module[1].module  # the ValueOperator's MLP
+
+        def dist_of(obs):
+            loc, std = scale(mlp(scaler(obs)))
+            return dist_class(loc=loc, scale=std, **dist_kwargs)
+
+        def value_of(obs):
+            return critic(scaler(obs))
+
+        return dist_of, value_of
+    actor, critic = policy.module[0].module, value.module
+
+    def dist_of(obs):
+        loc, std = actor(obs)
+        return dist_class(loc=loc, scale=std, **dist_kwargs)
+
+    return dist_of, critic
+
+
+def fast_ppo_loss(
+    config: PPOConfig,
+    policy: ProbabilisticActor,
+    value: TensorDictModuleBase,
+    loss_module: ClipPPOLoss,
+    in_key: str,
+):
+    """``loss_of(minibatch) -> (loss, logged)``: ``loss_module``'s loss (the
+    sum of its terms) and its logged outputs, on the minibatch's tensors.
+
+    What :class:`~torchrl.objectives.ClipPPOLoss` computes for these options
+    (no advantage standardisation in the loss), in the same order and with the
+    same random draws: the log-ratio ``w = log pi(a|s) - log pi_old(a|s)``; the
+    objective ``-mean(min(e^w A, e^clamp(w, log(1-eps), log(1+eps)) A))`` and the
+    share of clamped ``w``; the entropy bonus ``-coef * H`` (``H`` in closed form
+    for the Gaussian, one reparameterised sample's ``-log pi`` for the
+    tanh-Normal, as the loss does); the critic's ``coef * (target - V)^2``, with
+    ``clip_value`` the larger of it and the clipped value's error; each a mean
+    over the minibatch. The networks are called on tensors directly
+    (:func:`_tensor_networks`): the tensordict plumbing of the loss and of the
+    modules is the part of a step that this saves.
+    """
+    dist_of, value_of = _tensor_networks(config, policy, value)
+    keys = loss_module.tensor_keys
+    log_prob_key = keys.sample_log_prob
+    eps = loss_module.clip_epsilon
+    low, high = (-eps).log1p(), eps.log1p()
+    entropy_coef = loss_module.entropy_coeff if loss_module.entropy_bonus else None
+    critic_coef = loss_module.critic_coeff
+    clip_value = loss_module.clip_value
+    samples = loss_module.samples_mc_entropy
+
+    def loss_of(minibatch):
+        obs = minibatch.get(in_key)
+        action = minibatch.get(keys.action)
+        old_log_prob = minibatch.get(log_prob_key)
+        advantage = minibatch.get(keys.advantage)
+        dist = dist_of(obs)
+        log_prob = dist.log_prob(action)
+        log_weight = (log_prob - old_log_prob).unsqueeze(-1)
+        kl_approx = (old_log_prob - log_prob).unsqueeze(-1)
+        gain1 = log_weight.exp() * advantage
+        clamped = log_weight.clamp(low, high)
+        clip_fraction = (clamped != log_weight).to(log_weight.dtype).mean()
+        gain2 = clamped.exp() * advantage
+        gain = torch.stack([gain1, gain2], -1).min(dim=-1).values
+        loss_objective = (-gain).mean()
+        logged = {
+            "loss_objective": loss_objective.detach(),
+            "clip_fraction": clip_fraction.detach(),
+            "kl_approx": kl_approx.detach().mean(),
+        }
+        loss = loss_objective
+        if entropy_coef is not None:
+            if config.variant == "paper":  # closed form (IndependentNormal)
+                entropy = dist.entropy()
+            else:  # as ClipPPOLoss: no closed form, one reparameterised draw
+                _, draws = sample_and_log_prob(dist, (samples,), reparameterize=True)
+                entropy = -draws.mean(0)
+            entropy = entropy.unsqueeze(-1)
+            loss_entropy = (-entropy_coef * entropy).mean()
+            logged["entropy"] = entropy.detach().mean()
+            logged["loss_entropy"] = loss_entropy.detach()
+        target = minibatch.get(keys.value_target)
+        state_value = value_of(obs)
+        loss_value = nn.functional.mse_loss(target, state_value, reduction="none")
+        if clip_value is not None:
+            old_value = minibatch.get(keys.value)
+            clipped = (state_value - old_value).clamp(-clip_value, clip_value)
+            loss_clipped = nn.functional.mse_loss(
+                target, old_value + clipped, reduction="none"
+            )
+            loss_value = torch.maximum(loss_value, loss_clipped)
+        loss_critic = (critic_coef * loss_value).mean()
+        logged["loss_critic"] = loss_critic.detach()
+        loss = loss + loss_critic
+        if entropy_coef is not None:
+            loss = loss + loss_entropy
+        return loss, logged
+
+    return loss_of
 
 
 #: ClipPPOLoss outputs logged (means over the batch's minibatch steps).
