@@ -9,8 +9,9 @@ and reads ``frames_per_second`` from its metrics. Three variants run in
 alternation, each run in a fresh process, ``--repeats`` times each:
 
 - ``before``: the package as it was at ``--before`` (default
-  :data:`BEFORE`, the last commit before this work), extracted from git into a
-  temporary folder and imported from there;
+  :data:`BEFORE`, the last commit before this work; for the cases of
+  :data:`CASE_BEFORE` their own commit: the paper's PPO against its first
+  version), extracted from git into a temporary folder and imported from there;
 - ``serial_env``: the package now with ``env_backend="serial"`` (each sub-env
   a ``GymEnv`` of a ``SerialEnv``, the layout before the vector backend);
 - ``reference_update``: the package now with ``update_path="reference"``
@@ -68,7 +69,12 @@ CASES = {
         "PPOConfig",
         dict(env="halfcheetah", frames=8000, variant="tanh_normal"),
     ),
+    # the paper's PPO (the default since issue 13; one env), against its own
+    # first version
+    "ppo_paper_hopper": ("PPOConfig", dict(env="hopper", frames=6000)),
 }
+#: Cases whose "before" is another commit than ``--before``.
+CASE_BEFORE = {"ppo_paper_hopper": "f5e7f82"}
 VARIANTS = ("before", "reference_update", "serial_env", "fast")
 
 #: (label, file suffix, function name) whose cumulative time is reported.
@@ -193,7 +199,9 @@ def markdown(result: dict) -> str:
         "",
         f"Machine: {result['machine']['cpu']}, {result['machine']['cores']} cores; "
         f"torch {result['machine']['torch']}.",
-        f"Command: `python -m benchmarks.training` (before: `{result['before']}`).",
+        "Command: `python -m benchmarks.training` (before: "
+        + ", ".join(f"{n} `{r}`" for n, r in result["case_before"].items())
+        + ").",
         "",
         "Frames/s, best of the runs (each in a fresh process, in alternation).",
         "`before`: the package at the commit above; `reference_update`: the",
@@ -251,8 +259,12 @@ def main(argv=None) -> dict | None:
         return None
     cases = {}
     with tempfile.TemporaryDirectory() as tmp:
-        before_tree = extract_before(args.before, Path(tmp) / "before")
+        trees = {}
         for name in args.cases:
+            revision = CASE_BEFORE.get(name, args.before)
+            if revision not in trees:
+                trees[revision] = extract_before(revision, Path(tmp) / revision)
+            before_tree = trees[revision]
             runs = {variant: [] for variant in VARIANTS}
             packages = {}
             for r in range(args.repeats):
@@ -284,6 +296,7 @@ def main(argv=None) -> dict | None:
         "machine": machine(),
         "threads": torch.get_num_threads(),
         "before": args.before,
+        "case_before": {n: CASE_BEFORE.get(n, args.before) for n in args.cases},
         "cases": cases,
     }
     print(write_json(args.out, "training.json", result))
