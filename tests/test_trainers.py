@@ -22,6 +22,7 @@ import torchrl_maxconddiv.evaluation as evaluation
 import torchrl_maxconddiv.trainers.evaluate as evaluate_module
 import torchrl_maxconddiv.trainers.logs as logs
 import torchrl_maxconddiv.trainers.train_env as train_env
+import torchrl_maxconddiv.trainers.vector_env as vector_env
 from torchrl_maxconddiv.envs import make_env
 from torchrl_maxconddiv.evaluation import evaluate_episodes
 from torchrl_maxconddiv.trainers import (
@@ -428,7 +429,9 @@ def short_episode_run(request, tmp_path_factory) -> dict:
     short = SHORT_EPISODES[config.env]
     with pytest.MonkeyPatch.context() as patch:
         short_args = functools.partial(train_env.gym_env_args, **short)
-        patch.setattr(train_env, "gym_env_args", short_args)  # the sub-envs' args
+        # the sub-envs' args, for each env backend
+        patch.setattr(train_env, "gym_env_args", short_args)
+        patch.setattr(vector_env, "gym_env_args", short_args)
         patch.setattr(TrainStats, "log_batch", spy)
         train(config, path)
     sigma, tau = config.ccsd()

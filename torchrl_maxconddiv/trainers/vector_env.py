@@ -40,7 +40,8 @@ class ResumableVectorEnv(GymWrapper):
         name (str): an env name of :func:`~torchrl_maxconddiv.envs.make_env`.
         num_envs (int): the number of sub-envs.
         terminate_when_unhealthy (bool, optional): as in
-            :func:`~torchrl_maxconddiv.envs.gym_env_args`. Defaults to ``False``.
+            :func:`~torchrl_maxconddiv.envs.gym_env_args` (``None``: its
+            default, ``False``).
         **kwargs: passed to ``GymWrapper``.
 
     Examples:
@@ -57,12 +58,13 @@ class ResumableVectorEnv(GymWrapper):
         self,
         name: str,
         num_envs: int,
-        terminate_when_unhealthy: bool = False,
+        terminate_when_unhealthy: bool | None = None,
         **kwargs: Any,
     ) -> None:
-        env_id, gym_kwargs = gym_env_args(
-            name, terminate_when_unhealthy=terminate_when_unhealthy
-        )
+        options = {}
+        if terminate_when_unhealthy is not None:
+            options["terminate_when_unhealthy"] = terminate_when_unhealthy
+        env_id, gym_kwargs = gym_env_args(name, **options)
         make = functools.partial(gym.make, env_id, **gym_kwargs)
         vector = gym.vector.SyncVectorEnv(
             [make] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED
