@@ -12,7 +12,7 @@ TORCH_SPEC ?= torch==2.13.0
 
 setup:
 	$(PYTHON) -m pip install --quiet "$(TORCH_SPEC)"
-	$(PYTHON) -m pip install --quiet -e ".[test,experiments]"
+	$(PYTHON) -m pip install --quiet -e ".[test,experiments,distributed,offline]"
 
 setup-docs: setup
 	$(PYTHON) -m pip install --quiet -e ".[docs]"

@@ -35,6 +35,7 @@ from omegaconf.errors import OmegaConfBaseException
 from torchrl_maxconddiv.envs import ENV_NAMES, env_facts
 from torchrl_maxconddiv.evaluation import TASK_METRICS
 from torchrl_maxconddiv.experiments import compare, sweep, thought_experiment
+from torchrl_maxconddiv.offline import cli as offline_cli
 from torchrl_maxconddiv.trainers import (
     METHODS,
     ConfigError,
@@ -47,7 +48,8 @@ from torchrl_maxconddiv.trainers import (
     evaluate_run,
     train,
 )
-from torchrl_maxconddiv.trainers.config import LOGGERS
+from torchrl_maxconddiv.trainers.collectors import CollectorWorkerError
+from torchrl_maxconddiv.trainers.config import COLLECTORS, LOGGERS
 from torchrl_maxconddiv.trainers.evaluate import EVAL_SEED_OFFSET
 from torchrl_maxconddiv.trainers.plots import (
     plot_kde,
@@ -106,6 +108,9 @@ _OPTIONS = {
     "checkpoint_every": "--checkpoint-every",
     "logger": "--logger",
     "progress_every": "--quiet",
+    "collector": "--collector",
+    "workers": "--workers",
+    "ray_address": "--ray-address",
 }
 
 
@@ -186,6 +191,28 @@ def _parser() -> _Parser:
         choices=LOGGERS,
         default=None,
         help="csv (default), tensorboard, wandb",
+    )
+    train_p.add_argument(
+        "--collector",
+        choices=COLLECTORS,
+        default=None,
+        help="who steps the envs: local (default, this process), multi (one "
+        "process per worker), ray (Ray actors), distributed (torch.distributed); "
+        "see docs/distributed.md",
+    )
+    train_p.add_argument(
+        "--workers",
+        type=_int_at_least(1),
+        default=None,
+        metavar="K",
+        help="collector workers, a divisor of --envs (default 1)",
+    )
+    train_p.add_argument(
+        "--ray-address",
+        default=None,
+        metavar="ADDR",
+        help="with --collector ray: a running Ray cluster (e.g. auto or "
+        "HOST:6379); default: a local Ray started and stopped by the command",
     )
     train_p.add_argument(
         "--set",
@@ -325,6 +352,7 @@ def _parser() -> _Parser:
         metavar="DIR",
         help="output folder (default: the first RUN's figures/)",
     )
+    offline_cli.add_commands(commands)
     return parser
 
 
@@ -385,6 +413,7 @@ def main(argv: list[str] | None = None) -> int:
             "sweep": _sweep,
             "evaluate": _evaluate,
             "plot": _plot,
+            **offline_cli.COMMANDS,
         }[args.command]
         with warnings.catch_warnings():
             warnings.showwarning = _one_line_warning
@@ -464,6 +493,9 @@ def _explicit(args: argparse.Namespace) -> dict[str, Any]:
         "checkpoint_every": args.checkpoint_every,
         "logger": args.logger,
         "progress_every": 0 if args.quiet else None,
+        "collector": args.collector,
+        "workers": args.workers,
+        "ray_address": args.ray_address,
     }
     return {k: v for k, v in values.items() if v is not None}
 
@@ -506,7 +538,9 @@ def _train(args: argparse.Namespace) -> int:
     if args.resume:
         saved = _saved_config(folder)
         options = {**explicit, **_overrides(type(saved), args.set)}
+        address = options.pop("ray_address", saved.ray_address)  # may move
         config = _same_config(saved, args.method, options, out)
+        config = dataclasses.replace(config, ray_address=address)
     else:
         options = {**explicit, **_overrides(config_class(env, method), args.set)}
         options.pop("env", None)
@@ -528,6 +562,12 @@ def _train(args: argparse.Namespace) -> int:
         metrics = train(config, out, resume=args.resume)
     except (CheckpointVersionError, CheckpointError) as exc:  # before any training
         _fail("train", f"argument --resume: {exc}")
+    except CollectorWorkerError as exc:
+        print(
+            f"{PROG} train: error: {exc} ({PROG} train --out {out} --resume)",
+            file=sys.stderr,
+        )
+        return 1
     except KeyboardInterrupt:
         print(
             f"{PROG} train: interrupted; continue with: {PROG} train --out {out} "

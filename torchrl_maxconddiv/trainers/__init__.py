@@ -148,14 +148,17 @@ def train(
     *,
     resume: bool = False,
     stop_after_batches: int | None = None,
+    on_batch: Callable[[Any, int], None] | None = None,
 ) -> dict[str, Any] | None:
-    """Runs the trainer of ``config`` (DQN, PPO or the random baseline)."""
+    """Runs the trainer of ``config`` (DQN, PPO or the random baseline);
+    ``on_batch(batch, frames)`` sees every collected batch (:func:`train_loop`)."""
     return train_loop(
         config,
         out,
         ALGORITHMS[config.algorithm][1],
         resume=resume,
         stop_after_batches=stop_after_batches,
+        on_batch=on_batch,
     )
 
 

@@ -20,14 +20,17 @@ from torchrl_maxconddiv.envs import ENV_NAMES, env_facts, paper_ccsd
 from torchrl_maxconddiv.window import SPLITS
 
 __all__ = [
+    "COLLECTORS",
     "LOGGERS",
     "METHODS",
     "MIXTURE_METHODS",
+    "REMOTE_METHODS",
     "ConfigError",
     "RunConfig",
     "batch_frames",
     "check_bool",
     "check_choice",
+    "check_collector",
     "check_config",
     "check_int",
     "check_mixture_budget",
@@ -235,6 +238,20 @@ class RunConfig:
     #: ``torch.set_num_threads`` during the run: the per-step tensors are tiny,
     #: and extra threads slow them down on a busy machine.
     threads: int = 1
+    #: Who steps the envs (``docs/distributed.md``): ``"local"`` (one TorchRL
+    #: ``Collector`` in this process), ``"multi"`` (``MultiSyncCollector``, one
+    #: process per worker), ``"ray"`` (``RayCollector``, one Ray actor per
+    #: worker) or ``"distributed"`` (``DistributedCollector``, torch.distributed
+    #: with the ``"mp"`` launcher). The ``num_envs`` sub-envs are split evenly
+    #: over the workers, each sub-env with the seed it has locally.
+    collector: Literal["local", "multi", "ray", "distributed"] = "local"
+    #: Collector workers (``collector`` other than ``"local"``); must divide
+    #: ``num_envs``.
+    workers: int = 1
+    #: ``collector="ray"``: the address of a running Ray cluster
+    #: (``ray.init(address=...)``, e.g. ``"auto"`` or ``"10.0.0.1:6379"``);
+    #: ``None`` starts a local Ray for the run and stops it at the end.
+    ray_address: str | None = None
 
     @property
     def algorithm(self) -> str:
@@ -324,6 +341,7 @@ def check_config(config: RunConfig) -> None:
     check_choice("logger", config.logger, LOGGERS)
     check_int("progress_every", config.progress_every, 0)
     check_int("threads", config.threads, 1)
+    check_collector(config)
     if config.logger == "tensorboard" and not _installed("tensorboard"):
         raise ConfigError("logger", "tensorboard is not installed.")
     if config.logger == "wandb" and not _installed("wandb"):
@@ -359,6 +377,72 @@ def check_trainer_env(config: RunConfig, trainer: str) -> None:
             "(use DQN)."
         )
     raise ConfigError("env", message)
+
+
+#: The collectors of ``--collector``.
+COLLECTORS = ("local", "multi", "ray", "distributed")
+#: The methods whose reward transform runs the same in a worker process as in
+#: this one: its state is the per-env window or memory, all of it rebuilt from
+#: the config. The others are local-only (:func:`check_collector` says why).
+REMOTE_METHODS = ("maxconddiv", "maxjdiv", "cmmd", "re3", "rise", "random")
+_LOCAL_ONLY = {
+    "icm": "its networks are trained in this process",
+    "rnd": "its networks and statistics are trained in this process",
+    "kl": "it counts its non-finite rewards inside the env",
+    "msee": "the mixture writes its reward table into this process's env",
+    "maxrenyi": "the mixture writes its reward table into this process's env",
+}
+
+
+def check_collector(config: RunConfig) -> None:
+    """The collector options (``collector``, ``workers``, ``ray_address``);
+    raises :class:`ConfigError` naming the field."""
+    check_choice("collector", config.collector, COLLECTORS)
+    check_int("workers", config.workers, 1)
+    address = config.ray_address
+    if address is not None and (not isinstance(address, str) or not address):
+        raise ConfigError(
+            "ray_address", f"must be a non-empty string, got {address!r}."
+        )
+    if config.collector == "local":
+        if config.workers != 1:
+            raise ConfigError(
+                "workers",
+                f"needs a collector other than 'local', got workers={config.workers}.",
+            )
+    elif config.num_envs % config.workers:
+        raise ConfigError(
+            "workers",
+            f"must divide num_envs={config.num_envs} (each worker steps as many "
+            f"sub-envs), got {config.workers}.",
+        )
+    if address is not None and config.collector != "ray":
+        raise ConfigError(
+            "ray_address", f"needs collector 'ray', got {config.collector!r}."
+        )
+    if config.collector == "local":
+        return
+    if config.method not in REMOTE_METHODS:
+        reason = _LOCAL_ONLY.get(
+            config.method, "a registered method is built in this process only"
+        )
+        raise ConfigError(
+            "collector",
+            f"{config.collector!r} cannot run method {config.method!r} ({reason}); "
+            f"use 'local' or one of {', '.join(REMOTE_METHODS)}.",
+        )
+    if getattr(config, "reward_obs", "raw") == "scaled":
+        raise ConfigError(
+            "collector",
+            f"{config.collector!r} cannot run reward_obs='scaled' (the env's "
+            "observation statistics are shared with this process's policy); "
+            "use 'local'.",
+        )
+    if config.collector == "ray" and not _installed("ray"):
+        raise ConfigError(
+            "collector",
+            "'ray' needs Ray: pip install 'torchrl-maxconddiv[distributed]'.",
+        )
 
 
 def _installed(module: str) -> bool:

@@ -25,9 +25,13 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
 
+from torchrl_maxconddiv.trainers.collectors import (
+    make_collector,
+    restore_collector,
+    snapshot_collector,
+)
 from torchrl_maxconddiv.trainers.config import RunConfig
 from torchrl_maxconddiv.trainers.evaluate import checkpoint_eval, finish_run
 from torchrl_maxconddiv.trainers.logs import (
@@ -38,18 +42,12 @@ from torchrl_maxconddiv.trainers.logs import (
 )
 from torchrl_maxconddiv.trainers.resume import (
     load_rng_state,
-    restore_collector,
     rng_state,
     seed_everything,
-    snapshot_collector,
 )
 from torchrl_maxconddiv.trainers.rewards import RunningRewardStd, make_reward
 from torchrl_maxconddiv.trainers.run_folder import CHECKPOINT_VERSION, RunFolder
-from torchrl_maxconddiv.trainers.train_env import (
-    make_probe_env,
-    make_train_env,
-    random_policy,
-)
+from torchrl_maxconddiv.trainers.train_env import make_probe_env, make_train_env
 
 __all__ = [
     "Algorithm",
@@ -102,6 +100,7 @@ def train_loop(
     *,
     resume: bool = False,
     stop_after_batches: int | None = None,
+    on_batch: Callable[[TensorDictBase, int], None] | None = None,
 ) -> dict[str, Any] | None:
     """Trains ``build``'s algorithm on the intrinsic reward, evaluates, writes ``out``.
 
@@ -118,6 +117,10 @@ def train_loop(
         stop_after_batches: stop after this many batches of *this call*, as if
             the process were killed there (no checkpoint is written; the run
             stays unfinished), and return ``None``: for tests of resume.
+        on_batch: ``on_batch(batch, frames)`` on every collected batch as the
+            collector gave it (before :func:`prepare_batch` and any update;
+            ``frames``: the count including it); it must not modify the batch.
+            The exploration datasets (:mod:`torchrl_maxconddiv.offline`) use it.
 
     Returns:
         the final metrics (also in ``out/metrics.json``), or ``None`` when stopped
@@ -134,12 +137,12 @@ def train_loop(
     threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)
     try:
-        return _loop(config, run, build, checkpoint, stop_after_batches)
+        return _loop(config, run, build, checkpoint, stop_after_batches, on_batch)
     finally:
         torch.set_num_threads(threads)
 
 
-def _loop(config, run, build, checkpoint, stop_after_batches):
+def _loop(config, run, build, checkpoint, stop_after_batches, on_batch=None):
     seed_everything(config.seed)
 
     # The env: sub-envs stepped together; ("next", "reward") is the intrinsic
@@ -149,19 +152,25 @@ def _loop(config, run, build, checkpoint, stop_after_batches):
     probe.close()
     env = make_train_env(config, reward.transform)
 
-    # The algorithm's modules, then the collector that runs its policy.
+    # The algorithm's modules, then the collector that runs its policy: on
+    # this env, or (config.collector) on workers that build their own share
+    # of it (this env then only gave the algorithm its specs).
     algorithm = build(config, env)
     policy = algorithm.policy
     eval_policy = policy if algorithm.eval_policy is None else algorithm.eval_policy
     total_frames = config.frames if algorithm.frames is None else algorithm.frames
-    collector = Collector(
-        env,
-        random_policy(env) if policy is None else policy,
+    collector = make_collector(
+        config,
+        policy,
         frames_per_batch=algorithm.frames_per_batch,
         total_frames=total_frames,
-        auto_register_policy_transforms=False,
-        **algorithm.collector_kwargs,
+        env=env,
+        collector_kwargs=algorithm.collector_kwargs,
+        frames_done=0 if checkpoint is None else checkpoint["frames"],
+        batches_done=0 if checkpoint is None else checkpoint["batches"],
     )
+    if config.collector != "local":
+        env.close()
     logger = make_logger(config, run)
     stats = TrainStats(config.env)
     state_holders = dict(algorithm.state)
@@ -195,27 +204,36 @@ def _loop(config, run, build, checkpoint, stop_after_batches):
     progress = Progress(total_frames, frames, config.progress_every)
     start = time.perf_counter()
     stopped, batches_this_call = False, 0
-    for batch in collector:
-        frames += batch.numel()
-        batches += 1
-        batches_this_call += 1
+    try:
+        for batch in collector:
+            frames += batch.numel()
+            batches += 1
+            batches_this_call += 1
 
-        # Learn: the reward's own networks, then the agent.
-        prepare_batch(batch, config, stats, scale)
-        extra = dict(reward.update(batch))
-        if algorithm.update is not None:
-            extra = {**algorithm.update(batch, frames), **extra}
-        if policy is not None:
-            collector.update_policy_weights_()
-        metrics = stats.log_batch(logger, batch, frames, extra)
-        progress.update(frames, metrics)
+            if on_batch is not None:
+                on_batch(batch, frames)
+            # Learn: the reward's own networks, then the agent.
+            prepare_batch(batch, config, stats, scale)
+            extra = dict(reward.update(batch))
+            if algorithm.update is not None:
+                extra = {**algorithm.update(batch, frames), **extra}
+            if policy is not None:
+                collector.update_policy_weights_()
+            metrics = stats.log_batch(logger, batch, frames, extra)
+            progress.update(frames, metrics)
 
-        if checkpoint_due(frames, batch.numel(), config, total_frames):
-            checkpoint_eval(config, eval_policy, logger, frames)
-            save_checkpoint(frames)
-        if stop_after_batches is not None and batches_this_call >= stop_after_batches:
-            stopped = frames < total_frames
-            break
+            if checkpoint_due(frames, batch.numel(), config, total_frames):
+                checkpoint_eval(config, eval_policy, logger, frames)
+                save_checkpoint(frames)
+            if (
+                stop_after_batches is not None
+                and batches_this_call >= stop_after_batches
+            ):
+                stopped = frames < total_frames
+                break
+    except BaseException:  # a dead worker, an interrupt: stop the others
+        collector.shutdown()
+        raise
     progress.close()
     train_seconds += time.perf_counter() - start
     collector.shutdown()

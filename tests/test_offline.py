@@ -1,0 +1,358 @@
+"""Exploration datasets, the offline learners and the Table 4 protocol."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, OneHot
+
+from torchrl_maxconddiv.cli import main
+from torchrl_maxconddiv.offline import (
+    DatasetError,
+    OfflineConfig,
+    build_learner,
+    collect,
+    load_dataset,
+    load_transitions,
+    read_metadata,
+    run_offline,
+    task_reward,
+    write_dataset,
+)
+from torchrl_maxconddiv.offline.dataset import KEYS
+from torchrl_maxconddiv.trainers import ConfigError, default_config, train
+
+# MountainCar truncates at 500 steps: 700 frames on one env hold a whole
+# (truncated) episode and a partial one.
+FRAMES = 700
+OPTIONS = dict(
+    num_envs=1,
+    frames_per_batch=100,
+    init_random_frames=100,
+    checkpoint_every=200,
+    eval_steps=50,
+    checkpoint_eval_steps=0,
+    progress_every=0,
+)
+
+
+def _rows(n_episodes_lengths, obs_dim=3, act_dim=2, truncate_last_full=True):
+    """Hand-made rows: episodes of the given lengths, the last one partial."""
+    gen = torch.Generator().manual_seed(0)
+    parts = []
+    for episode, length in enumerate(n_episodes_lengths):
+        obs = torch.randn(length + 1, obs_dim, generator=gen)
+        done = torch.zeros(length, 1, dtype=torch.bool)
+        truncated = torch.zeros(length, 1, dtype=torch.bool)
+        if episode < len(n_episodes_lengths) - 1 and truncate_last_full:
+            truncated[-1] = done[-1] = True
+        parts.append(
+            TensorDict(
+                {
+                    "observation": obs[:-1],
+                    "action": torch.rand(length, act_dim, generator=gen),
+                    "episode": torch.full((length,), episode),
+                    "step": torch.arange(length),
+                    "next": {
+                        "observation": obs[1:],
+                        "reward": torch.randn(length, 1, generator=gen),
+                        "terminated": torch.zeros(length, 1, dtype=torch.bool),
+                        "truncated": truncated,
+                        "done": done,
+                    },
+                },
+                [length],
+            )
+        )
+    return torch.cat(parts)
+
+
+def _assert_same(a: TensorDict, b: TensorDict) -> None:
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        x, y = a.get(key), b.get(key)
+        assert x.dtype == y.dtype and x.shape == y.shape, key
+        assert torch.equal(x, y), key
+
+
+# ------------------------------------------------------------------ format
+class TestDataset:
+    def test_written_and_read_back_bit_for_bit(self, tmp_path):
+        rows = _rows([5, 7, 3])  # two truncated episodes, one partial
+        write_dataset(tmp_path / "ds", rows, {"env": "hopper", "method": "x"})
+        back = load_transitions(tmp_path / "ds")
+        _assert_same(rows, back)
+        assert back.get(("next", "truncated")).sum() == 2
+        buffer = load_dataset(tmp_path / "ds", batch_size=4)
+        assert len(buffer) == 15 and buffer.sample().shape == (4,)
+        meta = read_metadata(tmp_path / "ds")
+        assert (meta["transitions"], meta["episodes"], meta["method"]) == (15, 3, "x")
+        assert not list(tmp_path.glob(".ds.tmp*"))  # the staging folder is gone
+
+    def test_a_missing_or_damaged_dataset_is_one_line_naming_the_path(
+        self, tmp_path, capsys
+    ):
+        with pytest.raises(DatasetError, match="no such folder") as info:
+            load_dataset(tmp_path / "nothing")
+        assert str(tmp_path / "nothing") in str(info.value)
+        (tmp_path / "empty").mkdir()
+        with pytest.raises(DatasetError, match="no metadata.json"):
+            load_dataset(tmp_path / "empty")
+
+        write_dataset(tmp_path / "ds", _rows([4, 4]), {"env": "hopper"})
+        data = tmp_path / "ds" / "data" / "observation.memmap"
+        raw = bytearray(data.read_bytes())
+        raw[3] ^= 0xFF
+        data.write_bytes(bytes(raw))
+        with pytest.raises(DatasetError, match="damaged") as info:
+            load_dataset(tmp_path / "ds")
+        assert str(data) in str(info.value) and "\n" not in str(info.value)
+        data.write_bytes(bytes(raw[:-4]))  # cut short
+        with pytest.raises(DatasetError, match="truncated"):
+            load_dataset(tmp_path / "ds", verify=False)
+        (tmp_path / "ds" / "metadata.json").write_text("{not json")
+        with pytest.raises(DatasetError, match="unreadable"):
+            load_dataset(tmp_path / "ds")
+
+        code = main(
+            ["offline", "--dataset", str(tmp_path / "ds"), "--steps", "2"]
+            + ["--out", str(tmp_path / "run")]
+        )
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and len(err.splitlines()) == 1
+        assert err.startswith("maxconddiv offline: error:") and "ds" in err
+
+    def test_task_reward_is_the_goal_on_the_maze_and_the_env_reward_elsewhere(self):
+        obs = torch.tensor([[19.0, 19.0], [19.0, 18.0]])
+        env_reward = torch.tensor([[0.5], [0.5]])
+        assert task_reward("maze", obs, env_reward).squeeze(-1).tolist() == [1, 0]
+        assert task_reward("hopper", obs, env_reward).squeeze(-1).tolist() == [0.5] * 2
+
+
+# ------------------------------------------------------------------ collect
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+    """A MountainCar collection, and the batches the same training gave."""
+    root = tmp_path_factory.mktemp("collect")
+    meta = collect("mountaincar", "maxconddiv", FRAMES, root / "ds", options=OPTIONS)
+    batches = []
+    config = default_config("mountaincar", "maxconddiv", frames=FRAMES, **OPTIONS)
+    train(config, root / "ref", on_batch=lambda b, f: batches.append(b.clone()))
+    return root, meta, batches
+
+
+class TestCollect:
+    def test_every_transition_with_the_task_reward_and_truncation(self, collected):
+        root, meta, batches = collected
+        data = load_transitions(root / "ds")
+        flat = torch.cat([b.reshape(-1) for b in batches])
+        order = torch.sort(flat["collector", "traj_ids"], stable=True).indices
+        ref = flat[order]
+        assert meta["transitions"] == FRAMES and meta["env"] == "mountaincar"
+        assert meta["method"] == "maxconddiv" and meta["seed"] == 0
+        assert (
+            "git_commit" in meta
+            and (root / "ds" / "explorer" / "metrics.json").is_file()
+        )
+        for ours, theirs in [
+            ("observation", "observation"),
+            ("action", "action"),
+            (("next", "observation"), ("next", "observation")),
+            (("next", "reward"), ("next", "extrinsic_reward")),  # not intrinsic
+            (("next", "terminated"), ("next", "terminated")),
+            (("next", "truncated"), ("next", "truncated")),
+            (("next", "done"), ("next", "done")),
+        ]:
+            assert torch.equal(data[ours], ref[theirs]), ours
+        # one whole episode truncated at 500 steps, then a partial one
+        assert data["episode"].tolist() == [0] * 500 + [1] * 200
+        assert data["step"].tolist() == list(range(500)) + list(range(200))
+        truncated = data["next", "truncated"].squeeze(-1)
+        assert truncated.nonzero().squeeze(-1).tolist() == [499]
+        assert not data["next", "done"][-1]
+        assert (data["next", "reward"] == -1).all()
+        # within an episode, each next observation is the following observation
+        same = data["episode"][1:] == data["episode"][:-1]
+        assert torch.equal(
+            data["next", "observation"][:-1][same], data["observation"][1:][same]
+        )
+
+    def test_an_interrupted_collection_resumes_to_the_same_dataset(self, collected):
+        root, _, _ = collected
+        out = root / "resumed"
+        assert (
+            collect(
+                "mountaincar",
+                "maxconddiv",
+                FRAMES,
+                out,
+                options=OPTIONS,
+                stop_after_batches=3,  # a checkpoint at 200 frames, killed at 300
+            )
+            is None
+        )
+        assert not out.exists()  # never half a dataset
+        chunks = sorted(
+            p.name for p in (root / "resumed.partial" / "batches").iterdir()
+        )
+        assert chunks[-1] == "frames_000000000300"
+        collect("mountaincar", "maxconddiv", FRAMES, out, options=OPTIONS)
+        _assert_same(load_transitions(root / "ds"), load_transitions(out))
+        assert not (root / "resumed.partial").exists()
+        with pytest.raises(FileExistsError):
+            collect("mountaincar", "maxconddiv", FRAMES, out, options=OPTIONS)
+
+
+# ---------------------------------------------------------------- learners
+def _chain(actions, gamma=0.9):
+    """States 0, 1, 2: action 1 moves right, action 0 stays; entering 2 pays 1
+    and terminates. The rows of every (state < 2, action in ``actions``)."""
+    rows = []
+    for s in (0, 1):
+        for a in actions:
+            s2 = s + 1 if a == 1 else s
+            rows.append((s, a, s2, float(s2 == 2), s2 == 2))
+    s, a, s2, r, t = map(list, zip(*rows, strict=True))
+    n = len(rows)
+    term = torch.tensor(t).unsqueeze(-1)
+    return TensorDict(
+        {
+            "observation": torch.tensor(s, dtype=torch.float32).unsqueeze(-1),
+            "action": torch.nn.functional.one_hot(torch.tensor(a), 2),
+            "next": {
+                "observation": torch.tensor(s2, dtype=torch.float32).unsqueeze(-1),
+                "reward": torch.tensor(r).unsqueeze(-1),
+                "terminated": term,
+                "done": term.clone(),
+                "truncated": torch.zeros(n, 1, dtype=torch.bool),
+            },
+        },
+        [n],
+    )
+
+
+def _chain_q(gamma, policy_weights=None):
+    """Float64 value iteration on the chain: Q* (``policy_weights`` None) or the
+    Q of the stochastic policy ``policy_weights[a]`` (policy evaluation)."""
+    q = np.zeros((2, 2), dtype=np.float64)
+    for _ in range(2000):
+        v = q.max(1) if policy_weights is None else q @ np.asarray(policy_weights)
+        new = np.empty_like(q)
+        for s in (0, 1):
+            new[s, 0] = gamma * v[s]
+            new[s, 1] = 1.0 if s == 1 else gamma * v[s + 1]
+        q = new
+    return q
+
+
+def _fit(algo, data, steps=600, **options):
+    torch.manual_seed(0)
+    config = OfflineConfig(
+        algo=algo,
+        hidden=(32,),
+        batch_size=data.shape[0],
+        lr=1e-2,
+        target_tau=0.1,
+        gamma=0.9,
+        **options,
+    )
+    learner = build_learner(config, 1, OneHot(2), torch.zeros(1), torch.ones(1))
+    for _ in range(steps):
+        learner.step(data.clone())
+    return learner.q_values(torch.tensor([[0.0], [1.0]])).double().numpy()
+
+
+class TestLearners:
+    def test_cql_without_penalty_learns_the_optimal_q(self):
+        q = _fit("cql", _chain([0, 1]), cql_weight=0.0)
+        np.testing.assert_allclose(q, _chain_q(0.9), atol=0.02)
+
+    def test_iql_at_expectile_half_learns_the_behaviour_q(self):
+        q = _fit("iql", _chain([0, 1]), iql_expectile=0.5)
+        np.testing.assert_allclose(q, _chain_q(0.9, [0.5, 0.5]), atol=0.03)
+
+    def test_cql_keeps_the_unseen_action_below_the_behaviour(self):
+        q = _fit("cql", _chain([1]), cql_weight=1.0)  # action 0 never in the data
+        np.testing.assert_allclose(q[:, 1], _chain_q(0.9)[:, 1], atol=0.02)
+        assert (q[:, 0] < q[:, 1] - 1.0).all(), q
+
+    @pytest.mark.parametrize("algo", ["cql", "iql", "td3bc"])
+    def test_continuous_learners_step(self, algo):
+        torch.manual_seed(0)
+        data = _rows([20, 12])
+        config = OfflineConfig(algo=algo, hidden=(16,), batch_size=32)
+        spec = Bounded(-1.0, 1.0, shape=(2,))
+        learner = build_learner(config, 3, spec, torch.zeros(3), torch.ones(3))
+        metrics = [learner.step(data.clone()) for _ in range(4)][-1]
+        assert metrics and all(np.isfinite(v) for v in metrics.values())
+        action = learner.policy(TensorDict({"observation": torch.zeros(5, 3)}, [5]))
+        assert action["action"].shape == (5, 2) and action["action"].abs().max() <= 1
+        assert learner.q_values(torch.zeros(5, 3), torch.zeros(5, 2)).shape == (5, 1)
+
+    def test_bad_options_name_the_field(self):
+        with pytest.raises(ConfigError, match="steps"):
+            OfflineConfig(steps=0).check()
+        with pytest.raises(ConfigError, match="algo: td3bc needs continuous"):
+            build_learner(
+                OfflineConfig(algo="td3bc"), 1, OneHot(2), torch.zeros(1), torch.ones(1)
+            )
+
+    def test_offline_run_resumes_to_the_same_scores(self, collected, tmp_path):
+        root, _, _ = collected
+        config = OfflineConfig(
+            steps=8,
+            eval_every=4,
+            eval_episodes=1,
+            hidden=(16,),
+            batch_size=32,
+            checkpoint_every=2,
+        )
+        whole = run_offline(root / "ds", config, tmp_path / "a")
+        assert (
+            run_offline(root / "ds", config, tmp_path / "b", stop_after_steps=5) is None
+        )
+        again = run_offline(root / "ds", config, tmp_path / "b")
+        assert again["score"] == whole["score"] and again["steps"] == 8
+        ref = {"online": -100.0, "random": -500.0}
+        normed = run_offline(root / "ds", config, tmp_path / "c", reference=ref)
+        assert normed["normalized_score"] == (normed["score"] + 500.0) / 400.0
+
+
+# ------------------------------------------------------------------ table4
+def test_smoke_table4_runs_and_continues(tmp_path, capsys):
+    args = [
+        "table4", "--envs", "mountaincar", "--methods", "random,maxconddiv",
+        "--seeds", "0", "--frames", "300", "--steps", "10", "--online-frames", "200",
+        "--eval-episodes", "1", "--small", "--quiet", "--out", str(tmp_path),
+    ]  # fmt: skip
+    assert main(args) == 0
+    table = json.loads((tmp_path / "table4.json").read_text())
+    rows = {(r["env"], r["method"]): r for r in table["rows"]}
+    assert set(rows) == {("mountaincar", "random"), ("mountaincar", "maxconddiv")}
+    assert rows["mountaincar", "maxconddiv"]["paper"] == 0.587
+    assert rows["mountaincar", "random"]["dataset_frames"] == 300
+    markdown = (tmp_path / "table4.md").read_text()
+    assert "| mountaincar | cql | maxconddiv |" in markdown
+    assert (tmp_path / "table4.csv").read_text().startswith("env,algo,method,mean")
+    stamp = (tmp_path / "mountaincar" / "random-seed0" / "cql" / "metrics.json").stat()
+    capsys.readouterr()
+    assert main(args) == 0  # finished parts are read, not run again
+    again = tmp_path / "mountaincar" / "random-seed0" / "cql" / "metrics.json"
+    assert again.stat().st_mtime_ns == stamp.st_mtime_ns
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    assert main(["collect", "--env", "maze", "--frames", "0", "--out", "x"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--frames" in err[0]
+    code = main(
+        ["online", "--env", "maze", "--algo", "sac", "--frames", "10"]
+        + ["--out", str(tmp_path / "o")]
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "argument --algo" in err[0]
+    assert KEYS[0] == "observation"

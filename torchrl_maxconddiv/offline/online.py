@@ -1,0 +1,292 @@
+"""``maxconddiv online``: the online agent on the task reward, Table 4's reference.
+
+Table 4 normalises each offline score by an online SAC agent trained on the
+task reward. :func:`run_online` trains TorchRL's
+:class:`~torchrl.objectives.SACLoss` (continuous actions) or
+:class:`~torchrl.objectives.DQNLoss` (the discrete envs; ``sac`` there is
+refused) on ``make_env(env, maxconddiv=False)`` with the task reward
+(:func:`~torchrl_maxconddiv.offline.dataset.task_reward`) for ``frames`` env
+steps, one gradient step per env step after ``init_random_frames`` random
+ones, and scores it as the offline runs are scored
+(:func:`~torchrl_maxconddiv.offline.run.evaluate_return`), the random
+policy too. ``metrics.json``: ``score`` (the final policy), ``best_score``,
+``random_score``, and the budget (``frames``, ``gradient_steps``).
+Not resumable: an interrupted run starts again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.modules import EGreedyModule, ProbabilisticActor, QValueActor, TanhNormal
+from torchrl.objectives import DQNLoss, SACLoss, SoftUpdate
+
+from torchrl_maxconddiv.envs import env_facts, make_env
+from torchrl_maxconddiv.offline.dataset import task_reward
+from torchrl_maxconddiv.offline.learners import Normalize, make_mlp, make_qvalue
+from torchrl_maxconddiv.offline.run import evaluate_return
+from torchrl_maxconddiv.trainers.config import (
+    ConfigError,
+    check_choice,
+    check_int,
+    check_number,
+    check_positive,
+)
+from torchrl_maxconddiv.trainers.evaluate import EVAL_SEED_OFFSET
+from torchrl_maxconddiv.trainers.run_folder import atomic_torch_save, write_json
+
+__all__ = ["OnlineConfig", "default_online_algo", "run_online"]
+
+
+def default_online_algo(env: str) -> str:
+    """``"dqn"`` for the discrete envs, ``"sac"`` for MuJoCo."""
+    return "dqn" if env_facts(env).discrete else "sac"
+
+
+@dataclass
+class OnlineConfig:
+    """The options of an online reference run (``maxconddiv online``)."""
+
+    #: Env name of :func:`~torchrl_maxconddiv.envs.make_env`.
+    env: str = "mountaincar"
+    #: ``"sac"`` (continuous actions) or ``"dqn"`` (discrete); ``None``: the env's.
+    algo: Literal["sac", "dqn"] | None = None
+    #: Env steps (the budget).
+    frames: int = 100_000
+    #: Uniform random actions first (no gradient step before).
+    init_random_frames: int = 5_000
+    #: Env steps per collected batch; as many gradient steps follow it.
+    frames_per_batch: int = 100
+    batch_size: int = 256
+    hidden: tuple[int, ...] = (256, 256)
+    lr: float = 3e-4
+    gamma: float = 0.99
+    target_tau: float = 0.005
+    #: Replay buffer capacity.
+    buffer_size: int = 1_000_000
+    #: DQN: epsilon-greedy from 1 to ``eps_end`` over ``eps_decay_frames``.
+    eps_end: float = 0.05
+    eps_decay_frames: int = 20_000
+    #: Episodes of each evaluation (the policy acting deterministically).
+    eval_episodes: int = 5
+    #: Env steps between two evaluations (``None``: ``frames // 10``).
+    eval_every: int | None = None
+    #: The paper's two-decimal observation noise, as in the datasets.
+    rounding: bool = True
+    seed: int = 0
+    threads: int = 1
+
+    @property
+    def resolved_algo(self) -> str:
+        return default_online_algo(self.env) if self.algo is None else self.algo
+
+    def check(self) -> None:
+        """Raises :class:`ConfigError` naming the first bad field."""
+        try:
+            discrete = env_facts(self.env).discrete
+        except ValueError as exc:
+            raise ConfigError("env", str(exc)) from None
+        if self.algo is not None:
+            check_choice("algo", self.algo, ("sac", "dqn"))
+        if self.resolved_algo == "sac" and discrete:
+            raise ConfigError("algo", f"sac here is for boxes: {self.env} is discrete.")
+        if self.resolved_algo == "dqn" and not discrete:
+            raise ConfigError("algo", f"dqn needs discrete actions: {self.env}.")
+        check_int("frames", self.frames, 1)
+        check_int("init_random_frames", self.init_random_frames, 0)
+        check_int("frames_per_batch", self.frames_per_batch, 1)
+        check_int("batch_size", self.batch_size, 1)
+        if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
+            raise ConfigError("hidden", f"must be positive ints, got {self.hidden!r}.")
+        check_positive("lr", self.lr)
+        check_number("gamma", self.gamma, high=1.0)
+        check_number("target_tau", self.target_tau, high=1.0, closed="(]")
+        check_int("buffer_size", self.buffer_size, 1)
+        check_number("eps_end", self.eps_end, high=1.0, closed="[]")
+        check_int("eps_decay_frames", self.eps_decay_frames, 1)
+        check_int("eval_episodes", self.eval_episodes, 1)
+        if self.eval_every is not None:
+            check_int("eval_every", self.eval_every, 1)
+        check_int("seed", self.seed, 0)
+        check_int("threads", self.threads, 1)
+
+
+def _norm(env) -> Normalize:
+    """Bounded observations to ``[-1, 1]``; unbounded ones as they are."""
+    spec = env.observation_spec["observation"]
+    dim = spec.shape[-1]
+    if isinstance(spec, Bounded):
+        low, high = spec.space.low.float(), spec.space.high.float()
+        if torch.isfinite(low).all() and torch.isfinite(high).all():
+            return Normalize((low + high) / 2, (high - low) / 2)
+    return Normalize(torch.zeros(dim), torch.ones(dim))
+
+
+def _sac(config: OnlineConfig, env):
+    spec = env.action_spec_unbatched
+    obs_dim, act_dim = env.observation_spec["observation"].shape[-1], spec.shape[-1]
+    norm = _norm(env)
+    params = TensorDictModule(
+        nn.Sequential(
+            norm, make_mlp(config, obs_dim, 2 * act_dim), NormalParamExtractor()
+        ),
+        in_keys=["observation"],
+        out_keys=["loc", "scale"],
+    )
+    actor = ProbabilisticActor(
+        params,
+        in_keys=["loc", "scale"],
+        spec=spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
+        return_log_prob=True,
+    )
+    loss = SACLoss(actor, make_qvalue(config, obs_dim, act_dim, norm), action_spec=spec)
+    loss.make_value_estimator(gamma=config.gamma)
+    terms = ("loss_actor", "loss_qvalue", "loss_alpha")
+    return actor, actor, loss, terms, None
+
+
+def _dqn(config: OnlineConfig, env):
+    spec = env.action_spec_unbatched
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    q_net = nn.Sequential(_norm(env), make_mlp(config, obs_dim, spec.shape[-1]))
+    actor = QValueActor(q_net, in_keys=["observation"], spec=spec)
+    egreedy = EGreedyModule(
+        spec, eps_end=config.eps_end, annealing_num_steps=config.eps_decay_frames
+    )
+    loss = DQNLoss(actor, loss_function="l2", delay_value=True, action_space=spec)
+    loss.make_value_estimator(gamma=config.gamma)
+    return actor, TensorDictSequential(actor, egreedy), loss, ("loss",), egreedy
+
+
+def run_online(
+    config: OnlineConfig,
+    out: str | os.PathLike,
+    *,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Trains the online reference agent into ``out``; returns ``metrics.json``.
+
+    A finished run in ``out`` is read back; an unfinished one starts again.
+    """
+    config.check()
+    out = Path(out)
+    if (out / "metrics.json").is_file():
+        return json.loads((out / "metrics.json").read_text())
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "config.json", dataclasses.asdict(config))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        return _train(config, out, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(config: OnlineConfig, out: Path, progress) -> dict[str, Any]:
+    torch.manual_seed(config.seed)
+    env = make_env(
+        config.env, seed=config.seed, rounding=config.rounding, maxconddiv=False
+    )
+    build = _sac if config.resolved_algo == "sac" else _dqn
+    eval_policy, policy, loss, terms, egreedy = build(config, env)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=config.lr)
+    target = SoftUpdate(loss, tau=config.target_tau)
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(min(config.buffer_size, config.frames)),
+        batch_size=config.batch_size,
+    )
+    per_batch = min(config.frames_per_batch, config.frames)
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=per_batch,
+        total_frames=config.frames,
+        init_random_frames=config.init_random_frames,
+        auto_register_policy_transforms=False,
+    )
+    every = config.eval_every or max(1, config.frames // 10)
+    eval_seed = config.seed + EVAL_SEED_OFFSET
+
+    def evaluate() -> float:
+        returns = evaluate_return(
+            config.env,
+            eval_policy,
+            config.eval_episodes,
+            seed=eval_seed,
+            rounding=config.rounding,
+        )
+        return sum(returns) / len(returns)
+
+    frames, updates, evaluations = 0, 0, []
+    start = time.perf_counter()
+    for batch in collector:
+        frames += batch.numel()
+        flat = batch.reshape(-1)
+        nxt = flat.get("next")
+        nxt.set(
+            "reward",
+            task_reward(config.env, nxt.get("observation"), nxt.get("reward")),
+        )
+        buffer.extend(flat)
+        if frames > config.init_random_frames:
+            for _ in range(batch.numel()):
+                out_td = loss(buffer.sample())
+                total = sum(out_td.get(k) for k in terms)
+                optimizer.zero_grad()
+                total.backward()
+                optimizer.step()
+                target.step()
+                updates += 1
+            collector.update_policy_weights_()
+        if egreedy is not None:
+            egreedy.step(batch.numel())
+        if (
+            frames // every > (frames - batch.numel()) // every
+            or frames >= config.frames
+        ):
+            score = evaluate()
+            evaluations.append({"frames": frames, "score": score})
+            if progress is not None:
+                progress(f"online {config.resolved_algo} {frames} frames: {score:.4g}")
+    collector.shutdown()
+    seconds = time.perf_counter() - start
+    random_returns = evaluate_return(
+        config.env,
+        None,
+        config.eval_episodes,
+        seed=eval_seed,
+        rounding=config.rounding,
+    )
+    scores = [e["score"] for e in evaluations]
+    metrics = {
+        "env": config.env,
+        "algo": config.resolved_algo,
+        "seed": config.seed,
+        "frames": frames,
+        "gradient_steps": updates,
+        "budget": f"{frames} env steps, {updates} gradient steps of batch "
+        f"{config.batch_size}, {config.init_random_frames} random frames first",
+        "score": scores[-1],
+        "best_score": max(scores),
+        "random_score": sum(random_returns) / len(random_returns),
+        "eval_episodes": config.eval_episodes,
+        "evaluations": evaluations,
+        "train_seconds": round(seconds, 3),
+    }
+    atomic_torch_save({"policy": eval_policy.state_dict()}, out / "policy.pt")
+    write_json(out / "metrics.json", metrics)
+    return metrics

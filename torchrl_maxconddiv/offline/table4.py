@@ -1,0 +1,299 @@
+"""``maxconddiv table4``: the paper's Table 4 protocol, collect -> offline -> online.
+
+For every env: the online reference
+(:func:`~torchrl_maxconddiv.offline.online.run_online`, seed 0, and the random
+policy's score), then for every method and seed a
+dataset (:func:`~torchrl_maxconddiv.offline.collect.collect`) and each offline
+algorithm on it (:func:`~torchrl_maxconddiv.offline.run.run_offline`), the
+score normalised as ``(score - random) / (online - random)``. The folder::
+
+    OUT/<env>/online/                       the reference run
+    OUT/<env>/<method>-seed<S>/dataset/     the dataset
+    OUT/<env>/<method>-seed<S>/<algo>/      the offline run
+    OUT/table4.{json,csv,md}                the table
+
+Run it again to continue: finished parts are read back, an interrupted
+collection or offline run resumes. The table gives per env, algorithm and
+method the mean normalised final score over seeds with a percentile
+bootstrap 95 % interval
+(:func:`~torchrl_maxconddiv.experiments.compare.bootstrap_interval`), and the
+paper's number (:data:`PAPER_TABLE4`, CQL) beside it.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from torchrl_maxconddiv.envs import ENV_NAMES, env_facts
+from torchrl_maxconddiv.experiments.compare import bootstrap_interval
+from torchrl_maxconddiv.offline.collect import collect
+from torchrl_maxconddiv.offline.dataset import DatasetError, read_metadata
+from torchrl_maxconddiv.offline.learners import ALGOS, OfflineConfig
+from torchrl_maxconddiv.offline.online import OnlineConfig, run_online
+from torchrl_maxconddiv.offline.run import run_offline
+from torchrl_maxconddiv.trainers.config import METHODS, ConfigError
+from torchrl_maxconddiv.trainers.run_folder import atomic_write, write_json
+
+__all__ = ["PAPER_TABLE4", "summarize_table4", "table4"]
+
+#: The paper's Table 4 (CQL on each explorer's data, normalised by online
+#: SAC): env -> method -> score.
+PAPER_TABLE4: dict[str, dict[str, float]] = {
+    "mountaincar": {
+        "random": 0.0,
+        "icm": 0.454,
+        "rnd": 0.548,
+        "rise": 0.575,
+        "msee": 0.521,
+        "maxconddiv": 0.587,
+    },
+    "maze": {
+        "random": 0.0,
+        "icm": 0.634,
+        "rnd": 0.701,
+        "rise": 0.712,
+        "msee": 0.765,
+        "maxconddiv": 0.681,
+    },
+    "hopper": {
+        "random": 0.091,
+        "icm": 0.178,
+        "rnd": 0.330,
+        "rise": 0.117,
+        "msee": 0.622,
+        "maxconddiv": 0.812,
+    },
+    "halfcheetah": {
+        "random": 0.375,
+        "icm": 0.185,
+        "rnd": 0.322,
+        "rise": 0.239,
+        "msee": 0.259,
+        "maxconddiv": 0.262,
+    },
+    "ant": {
+        "random": 0.032,
+        "icm": 0.094,
+        "rnd": 0.161,
+        "rise": 0.133,
+        "msee": 0.237,
+        "maxconddiv": 0.194,
+    },
+}
+
+
+def _check(envs, methods, seeds, algos) -> None:
+    for name, values, choices in (
+        ("envs", envs, ENV_NAMES),
+        ("methods", methods, METHODS),
+        ("algos", algos, ALGOS),
+    ):
+        if not values:
+            raise ConfigError(name, "must name at least one.")
+        for value in values:
+            if value not in choices:
+                raise ConfigError(
+                    name, f"must be among {', '.join(choices)}, got {value!r}."
+                )
+    if not seeds or any(not isinstance(s, int) or s < 0 for s in seeds):
+        raise ConfigError("seeds", f"must be integers >= 0, got {list(seeds)!r}.")
+
+
+def table4(
+    envs: Sequence[str],
+    methods: Sequence[str],
+    seeds: Sequence[int],
+    out: str | os.PathLike,
+    *,
+    frames: int,
+    steps: int,
+    algos: Sequence[str] = ("cql",),
+    online_frames: int | None = None,
+    collect_options: Mapping[str, Any] | None = None,
+    offline_options: Mapping[str, Any] | None = None,
+    online_options: Mapping[str, Any] | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Runs (or continues) the whole protocol into ``out``; returns the table.
+
+    ``frames``: each dataset's size; ``steps``: each offline run's gradient
+    steps; ``online_frames``: the online reference's budget (default
+    ``frames``). The options dicts go to the explorer's config, the
+    :class:`~torchrl_maxconddiv.offline.learners.OfflineConfig` and the
+    :class:`~torchrl_maxconddiv.offline.online.OnlineConfig`. ``td3bc`` is
+    skipped on the discrete envs.
+    """
+    _check(envs, methods, seeds, algos)
+    out = Path(out)
+    say = progress or (lambda _: None)
+    for env in envs:
+        online_cfg = OnlineConfig(
+            env=env,
+            frames=online_frames or frames,
+            **{
+                "init_random_frames": min(5_000, (online_frames or frames) // 2),
+                **dict(online_options or {}),
+            },
+        )
+        say(f"{env}: online reference")
+        online = run_online(online_cfg, out / env / "online", progress=progress)
+        reference = {"online": online["score"], "random": online["random_score"]}
+        for method in methods:
+            for seed in seeds:
+                folder = out / env / f"{method}-seed{seed}"
+                dataset = folder / "dataset"
+                if not _is_dataset(dataset):
+                    say(f"{env}: collect {method} seed {seed}")
+                    collect(
+                        env,
+                        method,
+                        frames,
+                        dataset,
+                        seed=seed,
+                        options=collect_options,
+                    )
+                for algo in _algos_for(env, algos):
+                    say(f"{env}: {algo} on {method} seed {seed}")
+                    config = OfflineConfig(
+                        algo=algo, steps=steps, seed=seed, **dict(offline_options or {})
+                    )
+                    run_offline(
+                        dataset,
+                        config,
+                        folder / algo,
+                        reference=reference,
+                        progress=progress,
+                    )
+    return summarize_table4(out, envs, methods, seeds, algos)
+
+
+def _algos_for(env: str, algos: Sequence[str]) -> list[str]:
+    discrete = env_facts(env).discrete
+    return [a for a in algos if not (a == "td3bc" and discrete)]
+
+
+def _is_dataset(folder: Path) -> bool:
+    try:
+        read_metadata(folder)
+    except DatasetError:
+        return False
+    return True
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    return json.loads(path.read_text())
+
+
+def summarize_table4(
+    out: str | os.PathLike,
+    envs: Sequence[str],
+    methods: Sequence[str],
+    seeds: Sequence[int],
+    algos: Sequence[str] = ("cql",),
+) -> dict[str, Any]:
+    """Reads the finished runs of ``out`` and writes ``table4.{json,csv,md}``."""
+    out = Path(out)
+    rows = []
+    for env in envs:
+        online = _read_json(out / env / "online" / "metrics.json")
+        for algo in _algos_for(env, algos):
+            for method in methods:
+                runs = [
+                    _read_json(out / env / f"{method}-seed{s}" / algo / "metrics.json")
+                    for s in seeds
+                ]
+                scores = [r["normalized_score"] for r in runs]
+                finite = [s for s in scores if s is not None and math.isfinite(s)]
+                mean = sum(finite) / len(finite) if finite else math.nan
+                low, high = bootstrap_interval(finite) if finite else (math.nan,) * 2
+                rows.append(
+                    {
+                        "env": env,
+                        "algo": algo,
+                        "method": method,
+                        "seeds": list(seeds),
+                        "normalized_scores": scores,
+                        "raw_scores": [r["score"] for r in runs],
+                        "mean": mean,
+                        "ci_low": low,
+                        "ci_high": high,
+                        "paper": PAPER_TABLE4.get(env, {}).get(method)
+                        if algo == "cql"
+                        else None,
+                        "online_score": online["score"],
+                        "random_score": online["random_score"],
+                        "online_budget": online["budget"],
+                        "dataset_frames": runs[0]["dataset_frames"],
+                        "offline_steps": runs[0]["steps"],
+                    }
+                )
+    table = {"rows": rows}
+    write_json(out / "table4.json", table)
+    _write(out / "table4.csv", _csv(rows))
+    _write(out / "table4.md", _markdown(rows))
+    return table
+
+
+def _write(path: Path, text: str) -> None:
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
+_CSV_KEYS = (
+    "env",
+    "algo",
+    "method",
+    "mean",
+    "ci_low",
+    "ci_high",
+    "paper",
+    "online_score",
+    "random_score",
+    "dataset_frames",
+    "offline_steps",
+)
+
+
+def _csv(rows: list[dict[str, Any]]) -> str:
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=_CSV_KEYS, extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows(rows)
+    return buffer.getvalue()
+
+
+def _fmt(value: float | None) -> str:
+    if value is None:
+        return "–"
+    return "nan" if not math.isfinite(value) else f"{value:.3f}"
+
+
+def _markdown(rows: list[dict[str, Any]]) -> str:
+    lines = [
+        "# Table 4 (ExORL protocol)",
+        "",
+        "Normalised final score `(score - random) / (online - random)`: mean "
+        "over seeds [bootstrap 95 % interval]; the paper's CQL number beside it.",
+        "",
+        "| env | algo | method | ours | paper | seeds | online | random "
+        "| frames | steps |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        ours = f"{_fmt(r['mean'])} [{_fmt(r['ci_low'])}, {_fmt(r['ci_high'])}]"
+        lines.append(
+            f"| {r['env']} | {r['algo']} | {r['method']} | {ours} | "
+            f"{_fmt(r['paper'])} | {len(r['seeds'])} | {r['online_score']:.4g} | "
+            f"{r['random_score']:.4g} | {r['dataset_frames']} | "
+            f"{r['offline_steps']} |"
+        )
+    budgets = sorted({f"{r['env']}: {r['online_budget']}" for r in rows})
+    lines += ["", "Online reference budgets:", ""]
+    lines += [f"- {b}" for b in budgets]
+    return "\n".join(lines) + "\n"
