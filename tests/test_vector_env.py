@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+from itertools import islice
 
 import pytest
 import torch
@@ -114,3 +115,38 @@ def test_train_env_rewards_match_serial(method):
         collector.shutdown()
     assert rewards["vector"].abs().sum() > 0
     torch.testing.assert_close(rewards["vector"], rewards["serial"], rtol=0, atol=0)
+
+
+def test_resumed_collector_continues_the_trajectory_ids():
+    """A collector restored from a snapshot gives the next batches the same
+    trajectory ids as the uninterrupted one (episodes end in between)."""
+    from torchrl_maxconddiv.trainers.resume import (
+        restore_collector,
+        snapshot_collector,
+    )
+
+    def collector_of(env):
+        return Collector(env, random_policy(env), frames_per_batch=600,
+                         total_frames=-1)  # fmt: skip
+
+    config = default_config("mountaincar", "maxconddiv", num_envs=3, seed=2)
+    env = make_train_env(config)
+    torch.manual_seed(0)
+    straight = collector_of(env)
+    batches = [b["collector", "traj_ids"].clone() for b in islice(straight, 3)]
+    straight.shutdown()
+    env = make_train_env(config)
+    torch.manual_seed(0)
+    first = collector_of(env)
+    next(iter(first))
+    state, rng = snapshot_collector(first, env), torch.get_rng_state()
+    first.shutdown()
+    env = make_train_env(config)
+    resumed = collector_of(env)
+    restore_collector(resumed, env, state)
+    torch.set_rng_state(rng)
+    again = [b["collector", "traj_ids"].clone() for b in islice(resumed, 2)]
+    resumed.shutdown()
+    assert batches[2].max() > batches[0].max()  # new trajectories started
+    for want, got in zip(batches[1:], again, strict=True):
+        assert torch.equal(got, want)

@@ -29,6 +29,7 @@ __all__ = [
     "gym_env_of",
     "gym_env_state",
     "load_gym_env_state",
+    "load_traj_pool",
     "next_seed",
     "rnd_init_statistics",
     "set_collector_carrier",
@@ -86,6 +87,18 @@ def collector_carrier(collector: Any) -> TensorDictBase:
 def set_collector_carrier(collector: Any, carrier: TensorDictBase) -> None:
     """Puts back :func:`collector_carrier` (``Collector._carrier``)."""
     collector._carrier = carrier
+
+
+def load_traj_pool(collector: Any, state: Mapping[str, Any]) -> None:
+    """Sets the collector's next trajectory id (``Collector._traj_pool``) to the
+    one in ``state`` (``Collector.state_dict()["traj_pool"]``, if present).
+
+    ``Collector.load_state_dict`` restores it, then gives the carrier new ids
+    (it cannot restore the carrier); a resume that puts the saved carrier back
+    must put the counter back too, or every later trajectory id is off by the
+    number of envs."""
+    if "traj_pool" in state:
+        collector._traj_pool.load_state_dict(state["traj_pool"])
 
 
 def next_seed(seed: int) -> int:

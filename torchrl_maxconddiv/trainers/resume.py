@@ -22,6 +22,7 @@ from torchrl_maxconddiv._compat import (
     collector_carrier,
     gym_env_state,
     load_gym_env_state,
+    load_traj_pool,
     set_collector_carrier,
 )
 
@@ -84,3 +85,4 @@ def restore_collector(collector: Any, env: EnvBase, state: Mapping[str, Any]) ->
     if state["sub_envs"] is not None:
         env.set_exact_state(state["sub_envs"])
         set_collector_carrier(collector, state["carrier"].clone())
+        load_traj_pool(collector, saved)  # the saved carrier's ids continue
