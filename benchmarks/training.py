@@ -81,6 +81,7 @@ VARIANTS = ("before", "reference_update", "serial_env", "fast")
 PARTS = (
     ("collection", "collectors/_single.py", "rollout"),
     ("  batched env step (the sub-envs)", "envs/batched_envs.py", "_step"),
+    ("  vector env step (the sub-envs)", "gymnasium/vector/sync_vector_env.py", "step"),
     ("  intrinsic reward (its _step)", "torchrl_maxconddiv/intrinsic.py", "_step"),
     ("update", "torchrl_maxconddiv/trainers/dqn.py", "update"),
     ("update", "torchrl_maxconddiv/trainers/ppo.py", "update"),
