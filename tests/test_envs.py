@@ -66,6 +66,7 @@ TABLE_2 = {
 OBS_DIMS = {
     "maze": 2,
     "open_grid": 2,
+    "maze_loops": 2,
     "mountaincar": 2,
     "hopper": 12,
     "halfcheetah": 18,
@@ -74,6 +75,7 @@ OBS_DIMS = {
 ACTION_DIMS = {  # one-hot for the discrete envs
     "maze": 4,
     "open_grid": 4,
+    "maze_loops": 4,
     "mountaincar": 3,
     "hopper": 3,
     "halfcheetah": 6,
@@ -129,7 +131,7 @@ def random_policy(env, seed: int):
 class TestRegistration:
     def test_ids_are_registered(self):
         assert set(ENV_IDS) <= set(gym.registry)
-        assert len(ENV_IDS) == 6
+        assert len(ENV_IDS) == 7
 
     def test_registering_again_is_a_no_op(self):
         before = {env_id: gym.registry[env_id] for env_id in ENV_IDS}
@@ -279,7 +281,7 @@ class TestMazeEnv:
         assert MazeEnv().render() is None
 
     def test_bad_layout(self):
-        with pytest.raises(ValueError, match="layout must be 'maze' or 'open'"):
+        with pytest.raises(ValueError, match="must be 'maze', 'loops' or 'open'"):
             MazeEnv("spiral")
 
     def test_bad_render_mode(self):
@@ -330,7 +332,8 @@ class TestMakeEnv:
         for name in ENV_NAMES:
             transform = make_env(name).transform[-1]
             assert isinstance(transform, MaxCondDivTransform)
-            sigma, window = TABLE_2["maze" if name == "open_grid" else name]
+            maze_like = name in ("open_grid", "maze_loops")
+            sigma, window = TABLE_2["maze" if maze_like else name]
             assert paper_ccsd(name) == (sigma, window // 2)
             assert (transform.sigma, transform.sigma_y) == (sigma, sigma)
             assert 2 * transform.tau == window

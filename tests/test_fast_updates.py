@@ -302,3 +302,65 @@ _PPO_LOGGED = (
     "kl_approx",
     "clip_fraction",
 )
+
+
+def stacked_dqn_batch(n: int, gen: torch.Generator, key: str, dim: int) -> TensorDict:
+    """:func:`random_dqn_batch` with the Q-network's input under ``key``, ``dim``
+    wide (the frame stack's ``"observation_stack"``)."""
+    batch = random_dqn_batch(n, gen)
+    for prefix in ((), ("next",)):
+        batch.set((*prefix, key), 2 * torch.rand(n, dim, generator=gen) - 1)
+    return batch
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"optimizer": "sgd", "lr": 0.05},
+        {"optimizer": "sgd", "lr": 0.05, "max_grad_norm": 0, "loss_function": "l2"},
+        {"frame_stack": 3},
+        {"frame_stack": 2, "optimizer": "sgd", "lr": 0.05, "max_grad_norm": 0},
+    ],
+    ids=["sgd", "sgd-unclipped-l2", "frame_stack", "frame_stack-sgd-unclipped"],
+)
+def test_fast_dqn_options_follow_the_reference_path(options):
+    # The DQN options of issue 13 (the maze): plain SGD, no clipping, a
+    # frame-stacked input. Both paths from the same networks and batches.
+    config = DQNConfig(env="mountaincar", num_envs=2, **options)
+    env = make_train_env(config)
+    from torchrl_maxconddiv.trainers.train_env import policy_in_key
+
+    key = policy_in_key(env)
+    dim = env.observation_spec[key].shape[-1]
+    assert dim == 2 * options.get("frame_stack", 1)
+    runs = {}
+    for path in ("reference", "fast"):
+        config, algorithm = built_dqn(
+            env, update_path=path, init_random_frames=0, **options
+        )
+        assert algorithm.policy[0].in_keys == [key]
+        optimizer = algorithm.state["optimizer"]
+        want = (
+            torch.optim.SGD if options.get("optimizer") == "sgd" else torch.optim.Adam
+        )
+        assert type(optimizer) is want
+        gen = torch.Generator().manual_seed(3)
+        torch.manual_seed(4)
+        losses = [
+            algorithm.update(stacked_dqn_batch(100, gen, key, dim), 100 * (i + 1))
+            for i in range(4)
+        ]
+        runs[path] = (
+            [m["train/loss"] for m in losses],
+            algorithm.state["loss"].value_network_params.clone(),
+        )
+    env.close()
+    torch.testing.assert_close(
+        runs["fast"][0], runs["reference"][0], rtol=1e-4, atol=1e-7
+    )
+    initial = built_dqn(env, **options)[1].state["loss"].value_network_params
+    moved = 0.0
+    for k, value in runs["reference"][1].items(True, True):
+        torch.testing.assert_close(runs["fast"][1][k], value, rtol=1e-4, atol=1e-6)
+        moved = max(moved, (value - initial[k]).abs().max().item())
+    assert moved > 1e-3

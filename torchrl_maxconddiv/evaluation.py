@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from torchrl_maxconddiv.envs import ENV_FACTS, env_facts
-from torchrl_maxconddiv.envs.maze import GOAL, MAZE_WALLS
+from torchrl_maxconddiv.envs.maze import GOAL, LAYOUT_WALLS, MAZE_WALLS
 from torchrl_maxconddiv.grid import Grid
 
 __all__ = [
@@ -284,10 +284,8 @@ def evaluate_episodes(name: str, episodes: Sequence[np.ndarray]) -> dict[str, An
     metrics: dict[str, Any] = exploration_metrics(states, facts.grid)
     if facts.task == "flag_rate":
         metrics["flag_rate"] = mountaincar_flag_rate([e[:, 0] for e in eps])
-    elif facts.task == "maze":
-        metrics.update(maze_coverage(states[:, :2]))
-    elif facts.task == "open_grid":
-        metrics.update(maze_coverage(states[:, :2], np.zeros_like(MAZE_WALLS)))
+    elif facts.task in ("maze", "open_grid"):  # the env's own layout
+        metrics.update(maze_coverage(states[:, :2], LAYOUT_WALLS[facts.layout]))
     elif facts.task == "x_displacement":
         metrics.update(x_displacement(eps, 0))
     else:  # "xy_distance"

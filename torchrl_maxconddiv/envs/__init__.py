@@ -1,9 +1,10 @@
 """The paper's environments: gymnasium ids (registered on import) and ``make_env``.
 
 Importing this package registers ``MaxCondDiv/Maze-v0``, ``MaxCondDiv/OpenGrid-v0``,
-``MaxCondDiv/MountainCarLong-v0``, ``MaxCondDiv/Hopper-v0``,
-``MaxCondDiv/HalfCheetah-v0`` and ``MaxCondDiv/Ant-v0`` with gymnasium (again
-and again without error), so ``GymEnv("MaxCondDiv/Maze-v0")`` works.
+``MaxCondDiv/MazeLoops-v0``, ``MaxCondDiv/MountainCarLong-v0``,
+``MaxCondDiv/Hopper-v0``, ``MaxCondDiv/HalfCheetah-v0`` and ``MaxCondDiv/Ant-v0``
+with gymnasium (again and again without error), so
+``GymEnv("MaxCondDiv/Maze-v0")`` works.
 See ``docs/envs.md``.
 """
 
@@ -20,7 +21,14 @@ from torchrl_maxconddiv.envs.factory import (
     make_env,
     paper_ccsd,
 )
-from torchrl_maxconddiv.envs.maze import GOAL, MAZE_WALLS, START, MazeEnv
+from torchrl_maxconddiv.envs.maze import (
+    GOAL,
+    LAYOUT_WALLS,
+    MAZE_LOOPS_WALLS,
+    MAZE_WALLS,
+    START,
+    MazeEnv,
+)
 from torchrl_maxconddiv.envs.registration import ENV_IDS, register_envs
 
 register_envs()
@@ -33,6 +41,8 @@ __all__ = [
     "ENV_NAMES",
     "EnvFacts",
     "GOAL",
+    "LAYOUT_WALLS",
+    "MAZE_LOOPS_WALLS",
     "MAZE_WALLS",
     "PAPER_CCSD",
     "START",

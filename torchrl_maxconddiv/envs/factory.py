@@ -14,6 +14,7 @@ from torchrl_maxconddiv.envs.registration import (
     HALFCHEETAH_ID,
     HOPPER_ID,
     MAZE_ID,
+    MAZE_LOOPS_ID,
     MOUNTAINCAR_ID,
     OPEN_GRID_ID,
 )
@@ -53,6 +54,9 @@ class EnvFacts:
         task (str): the env's own signal in the evaluation metrics:
             ``"flag_rate"``, ``"maze"``, ``"open_grid"`` (coverage of the
             free cells), ``"x_displacement"`` or ``"xy_distance"``.
+        layout (str): a grid world's ``MazeEnv`` layout (a key of
+            :data:`~torchrl_maxconddiv.envs.maze.LAYOUT_WALLS`: the walls its
+            coverage counts the free cells of); ``""`` elsewhere.
     """
 
     env_id: str
@@ -64,6 +68,7 @@ class EnvFacts:
     grid_cells: bool = False
     grid: Grid | None = None
     task: str = ""
+    layout: str = ""
 
 
 _CELLS = Grid((0, 1), (-0.5, -0.5), (19.5, 19.5), (MAZE_SIZE, MAZE_SIZE))
@@ -71,7 +76,15 @@ _CELLS = Grid((0, 1), (-0.5, -0.5), (19.5, 19.5), (MAZE_SIZE, MAZE_SIZE))
 ENV_FACTS: dict[str, EnvFacts] = {
     # grid: (row, col), one cell per integer position.
     "maze": EnvFacts(
-        MAZE_ID, True, "dqn", 0.1, 50, grid_cells=True, grid=_CELLS, task="maze"
+        MAZE_ID,
+        True,
+        "dqn",
+        0.1,
+        50,
+        grid_cells=True,
+        grid=_CELLS,
+        task="maze",
+        layout="maze",
     ),
     "open_grid": EnvFacts(
         OPEN_GRID_ID,
@@ -82,6 +95,7 @@ ENV_FACTS: dict[str, EnvFacts] = {
         grid_cells=True,
         grid=_CELLS,
         task="open_grid",
+        layout="open",
     ),
     # grid: (x, v), gymnasium's observation bounds.
     "mountaincar": EnvFacts(
@@ -125,6 +139,19 @@ ENV_FACTS: dict[str, EnvFacts] = {
         grid=Grid((0, 1), (-20.0, -20.0), (20.0, 20.0), (20, 20)),
         task="xy_distance",
     ),
+    # not in the paper: the maze with 20 walls removed (loops), the maze's
+    # Table 2 values and evaluation
+    "maze_loops": EnvFacts(
+        MAZE_LOOPS_ID,
+        True,
+        "dqn",
+        0.1,
+        50,
+        grid_cells=True,
+        grid=_CELLS,
+        task="maze",
+        layout="loops",
+    ),
 }
 
 #: The names :func:`make_env` accepts.
@@ -136,13 +163,14 @@ CONTINUOUS_ENVS: tuple[str, ...] = tuple(
 )
 
 #: The paper's Table 2: ``(sigma, 2 * tau)`` of the CCSD estimate, per env of the
-#: paper (read from :data:`ENV_FACTS`; ``open_grid`` is not in the paper).
+#: paper (read from :data:`ENV_FACTS`; ``open_grid`` and ``maze_loops`` are not
+#: in the paper).
 PAPER_CCSD: dict[str, tuple[float, int]] = {
     "thought": (1.0, 50),
     **{
         name: (facts.sigma, facts.window)
         for name, facts in ENV_FACTS.items()
-        if name != "open_grid"
+        if name not in ("open_grid", "maze_loops")
     },
 }
 
@@ -162,7 +190,8 @@ def env_facts(name: str) -> EnvFacts:
 def paper_ccsd(name: str) -> tuple[float, int]:
     """The paper's ``(sigma, tau)`` for an env name of :data:`ENV_NAMES`.
 
-    ``tau`` is half Table 2's window ``2 tau``; ``open_grid`` uses the maze's.
+    ``tau`` is half Table 2's window ``2 tau``; ``open_grid`` and
+    ``maze_loops`` use the maze's.
 
     Examples:
         >>> paper_ccsd("mountaincar")
@@ -240,7 +269,8 @@ def make_env(
 
     Args:
         name: one of :data:`ENV_NAMES`: ``"maze"``, ``"open_grid"``,
-            ``"mountaincar"``, ``"hopper"``, ``"halfcheetah"``, ``"ant"``.
+            ``"maze_loops"``, ``"mountaincar"``, ``"hopper"``, ``"halfcheetah"``,
+            ``"ant"``.
 
     Keyword Args:
         seed: passed to ``env.set_seed`` (``None``: not seeded). Default 0.

@@ -1,9 +1,13 @@
-"""A 20 x 20 grid maze (the paper's Section 4.2 Maze) and its open-grid variant.
+"""A 20 x 20 grid maze (the paper's Section 4.2 Maze), its variant with loops,
+and its open-grid variant.
 
 The wall layout is generated once, at import, by :func:`make_maze_walls` with the
 fixed seed :data:`MAZE_SEED`, using a self-contained pseudo-random generator
 (SplitMix64), so it is the same on every machine, Python and NumPy version.
-``docs/envs.md`` prints it.
+``docs/envs.md`` prints it. The maze with loops (:data:`MAZE_LOOPS_WALLS`, not
+in the paper) is the same maze with :data:`MAZE_LOOPS_REMOVED` walls between
+two rooms removed, chosen by :func:`make_loop_walls` with the fixed seed
+:data:`MAZE_LOOPS_SEED`.
 """
 
 from __future__ import annotations
@@ -16,6 +20,10 @@ from gymnasium import spaces
 
 __all__ = [
     "GOAL",
+    "LAYOUT_WALLS",
+    "MAZE_LOOPS_REMOVED",
+    "MAZE_LOOPS_SEED",
+    "MAZE_LOOPS_WALLS",
     "MAZE_SEED",
     "MAZE_SIZE",
     "MAZE_WALLS",
@@ -23,11 +31,15 @@ __all__ = [
     "START",
     "MazeEnv",
     "layout_to_text",
+    "make_loop_walls",
     "make_maze_walls",
 ]
 
 MAZE_SIZE = 20
 MAZE_SEED = 0
+#: Walls the maze with loops removes from the perfect maze, and its seed.
+MAZE_LOOPS_REMOVED = 20
+MAZE_LOOPS_SEED = 1
 START = (0, 0)
 GOAL = (MAZE_SIZE - 1, MAZE_SIZE - 1)
 # action -> (d_row, d_col): 0 up, 1 down, 2 left, 3 right; row 0 is the top.
@@ -137,8 +149,58 @@ def layout_to_text(walls: np.ndarray) -> str:
     return "\n".join(rows)
 
 
+def make_loop_walls(
+    walls: np.ndarray, removed: int = MAZE_LOOPS_REMOVED, seed: int = MAZE_LOOPS_SEED
+) -> np.ndarray:
+    """A copy of a :func:`make_maze_walls` layout with ``removed`` walls taken out.
+
+    The candidates are the walls of the ``(size - 1) x (size - 1)`` core that
+    lie between two rooms (cells with one coordinate odd and the other even,
+    see :func:`make_maze_walls`), in row-major order; a partial Fisher-Yates
+    shuffle driven by SplitMix64 (``seed``) picks ``removed`` of them. In a
+    perfect maze the two rooms on either side of such a wall are already
+    connected, so each removed wall adds one free cell and one independent
+    cycle: the free cells stay connected, with ``edges = cells - 1 + removed``.
+
+    Examples:
+        >>> loops = make_loop_walls(make_maze_walls())
+        >>> int((~loops).sum())  # 201 + 20
+        221
+        >>> bool((loops <= make_maze_walls()).all())  # walls removed, none added
+        True
+    """
+    size = walls.shape[0]
+    core = walls[: size - 1, : size - 1]
+    rows, cols = np.nonzero(core)
+    between = (rows + cols) % 2 == 1  # one odd coordinate: between two rooms
+    candidates = list(zip(rows[between].tolist(), cols[between].tolist(), strict=True))
+    if not 0 <= removed <= len(candidates):
+        raise ValueError(
+            f"removed must be in [0, {len(candidates)}] (the walls between two "
+            f"rooms), got {removed}."
+        )
+    rng = _SplitMix64(seed)
+    for k in range(removed):  # partial Fisher-Yates: candidates[:removed]
+        j = k + rng.below(len(candidates) - k)
+        candidates[k], candidates[j] = candidates[j], candidates[k]
+    out = walls.copy()
+    for row, col in candidates[:removed]:
+        out[row, col] = False
+    return out
+
+
 MAZE_WALLS = make_maze_walls()
 MAZE_WALLS.flags.writeable = False
+MAZE_LOOPS_WALLS = make_loop_walls(MAZE_WALLS)
+MAZE_LOOPS_WALLS.flags.writeable = False
+_OPEN_WALLS = np.zeros((MAZE_SIZE, MAZE_SIZE), dtype=bool)
+_OPEN_WALLS.flags.writeable = False
+#: The wall mask of each ``MazeEnv`` layout.
+LAYOUT_WALLS: dict[str, np.ndarray] = {
+    "maze": MAZE_WALLS,
+    "loops": MAZE_LOOPS_WALLS,
+    "open": _OPEN_WALLS,
+}
 
 
 class MazeEnv(gym.Env[np.ndarray, np.int64]):
@@ -149,7 +211,9 @@ class MazeEnv(gym.Env[np.ndarray, np.int64]):
     An agent moves on a 20 x 20 grid of cells from the top-left corner
     ``(0, 0)``; the far corner ``(19, 19)`` is the hardest cell to reach. With
     ``layout="maze"`` the walls are :data:`MAZE_WALLS` (see
-    :func:`make_maze_walls`), with ``layout="open"`` there are none.
+    :func:`make_maze_walls`), with ``layout="loops"`` :data:`MAZE_LOOPS_WALLS`
+    (the same maze with 20 walls removed, see :func:`make_loop_walls`), with
+    ``layout="open"`` there are none.
 
     ## Action Space
 
@@ -173,8 +237,9 @@ class MazeEnv(gym.Env[np.ndarray, np.int64]):
     ## Episode End
 
     Never terminated. The registered ids (``MaxCondDiv/Maze-v0``,
-    ``MaxCondDiv/OpenGrid-v0``) truncate after 1,000 steps (gymnasium's
-    ``TimeLimit``), so the agent is put back at the start every 1,000 steps.
+    ``MaxCondDiv/MazeLoops-v0``, ``MaxCondDiv/OpenGrid-v0``) truncate after
+    1,000 steps (gymnasium's ``TimeLimit``), so the agent is put back at the
+    start every 1,000 steps.
 
     ## Information
 
@@ -185,7 +250,7 @@ class MazeEnv(gym.Env[np.ndarray, np.int64]):
     * v0: initial version.
 
     Args:
-        layout: ``"maze"`` (default) or ``"open"``.
+        layout: ``"maze"`` (default), ``"loops"`` or ``"open"``.
         render_mode: ``None`` or ``"ansi"`` (the layout as text, ``A`` the agent).
 
     Examples:
@@ -202,15 +267,14 @@ class MazeEnv(gym.Env[np.ndarray, np.int64]):
 
     def __init__(
         self,
-        layout: Literal["maze", "open"] = "maze",
+        layout: Literal["maze", "loops", "open"] = "maze",
         render_mode: str | None = None,
     ) -> None:
-        if layout == "maze":
-            self.walls = MAZE_WALLS
-        elif layout == "open":
-            self.walls = np.zeros((MAZE_SIZE, MAZE_SIZE), dtype=bool)
-        else:
-            raise ValueError(f"layout must be 'maze' or 'open', got {layout!r}.")
+        if layout not in LAYOUT_WALLS:
+            raise ValueError(
+                f"layout must be 'maze', 'loops' or 'open', got {layout!r}."
+            )
+        self.walls = LAYOUT_WALLS[layout]
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode must be None or 'ansi', got {render_mode!r}."

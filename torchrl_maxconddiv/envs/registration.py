@@ -12,12 +12,14 @@ __all__ = [
     "HALFCHEETAH_ID",
     "HOPPER_ID",
     "MAZE_ID",
+    "MAZE_LOOPS_ID",
     "MOUNTAINCAR_ID",
     "OPEN_GRID_ID",
     "register_envs",
 ]
 
 MAZE_ID = "MaxCondDiv/Maze-v0"
+MAZE_LOOPS_ID = "MaxCondDiv/MazeLoops-v0"
 OPEN_GRID_ID = "MaxCondDiv/OpenGrid-v0"
 MOUNTAINCAR_ID = "MaxCondDiv/MountainCarLong-v0"
 HOPPER_ID = "MaxCondDiv/Hopper-v0"
@@ -63,6 +65,11 @@ _REGISTRY: dict[str, dict[str, Any]] = {
             "include_cfrc_ext_in_observation": False,
             "terminate_when_unhealthy": False,
         },
+    ),
+    MAZE_LOOPS_ID: dict(
+        entry_point="torchrl_maxconddiv.envs.maze:MazeEnv",
+        max_episode_steps=1000,
+        kwargs={"layout": "loops"},
     ),
 }
 

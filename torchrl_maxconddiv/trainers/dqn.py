@@ -59,6 +59,7 @@ __all__ = [
     "DQNConfig",
     "build_dqn",
     "check_dqn_config",
+    "make_dqn_optimizer",
     "make_dqn_policy",
     "train_dqn",
 ]
@@ -84,18 +85,33 @@ class DQNConfig(RunConfig):
     buffer_size: int = 50_000
     #: Uniform random actions for the first frames (no gradient step before).
     init_random_frames: int = 1_000
-    #: Adam learning rate.
+    #: Learning rate of ``optimizer``.
     lr: float = 1e-3
+    #: ``"adam"`` (Adam at ``lr``) or ``"sgd"`` (plain SGD: ``w -= lr * grad``,
+    #: no momentum). With ``q_input="cell_onehot"``, ``loss_function="l2"``,
+    #: ``batch_size=1`` and ``max_grad_norm=0``, ``"sgd"`` is tabular Q-learning
+    #: with step size ``alpha = 2 * lr`` (``mse_loss``'s gradient is
+    #: ``2 (Q - y)``): ``Q[s, a] += 2 lr (r + gamma (1 - terminated) max_a'
+    #: Q_target[s', a'] - Q[s, a])`` per sampled transition.
+    optimizer: Literal["adam", "sgd"] = "adam"
     #: Hidden layer widths of the Q-network.
     hidden: tuple[int, ...] = (64, 64)
     #: Activation of the hidden layers: ``"relu"`` or ``"tanh"``.
     activation: Literal["relu", "tanh"] = "relu"
     #: What the Q-network reads: ``"coords"``, the observation scaled to
     #: ``[-1, 1]`` through the MLP of ``hidden``; or ``"cell_onehot"`` (maze,
-    #: open grid only), the one-hot of the agent's cell (400 inputs) through one
-    #: linear layer, i.e. a table of Q-values, tabular Q-learning (``hidden`` is
-    #: then unused).
+    #: open grid, maze with loops), the one-hot of the agent's cell (400
+    #: inputs) through one linear layer, i.e. a table of Q-values (``hidden`` is
+    #: then unused), trained by ``optimizer`` (tabular Q-learning with
+    #: ``"sgd"``, see there).
     q_input: Literal["coords", "cell_onehot"] = "coords"
+    #: The Q-network reads the last ``frame_stack`` observations the networks
+    #: see (``"observation_norm"``), concatenated oldest first (TorchRL's
+    #: :class:`~torchrl.envs.CatFrames` as ``"observation_stack"``, in the
+    #: training and the evaluation env; an episode's first step repeats its
+    #: reset observation). 1: the current observation only. Needs
+    #: ``q_input="coords"``.
+    frame_stack: int = 1
     #: Epsilon-greedy: epsilon at the start, at the end, and the frames it takes
     #: to go (linearly) from one to the other.
     eps_init: float = 1.0
@@ -106,13 +122,14 @@ class DQNConfig(RunConfig):
     target_tau: float = 0.01
     #: TD loss: ``"smooth_l1"`` (Huber) or ``"l2"``.
     loss_function: Literal["smooth_l1", "l2"] = "smooth_l1"
-    #: Gradient norm clipping.
+    #: Gradient norm clipping (0: none).
     max_grad_norm: float = 10.0
     #: How each batch's gradient steps run. ``"fast"``: one replay-buffer draw
     #: for all of them (the same indices as one draw per step), the TD(0) loss
-    #: of :class:`~torchrl.objectives.DQNLoss` on plain tensors, a fused Adam
-    #: and one foreach update of the target parameters. ``"reference"``: one
-    #: draw and one ``DQNLoss`` call per step, per-tensor Adam and
+    #: of :class:`~torchrl.objectives.DQNLoss` on plain tensors, a fused
+    #: optimiser and one foreach update of the target parameters.
+    #: ``"reference"``: one draw and one ``DQNLoss`` call per step, the
+    #: per-tensor optimiser and
     #: :class:`~torchrl.objectives.SoftUpdate`. Same results up to float
     #: rounding; ``benchmarks/training.py`` times both.
     update_path: Literal["fast", "reference"] = "fast"
@@ -147,6 +164,7 @@ def check_dqn_config(config: DQNConfig) -> None:
     check_int("buffer_size", config.buffer_size, 1)
     check_int("init_random_frames", config.init_random_frames, 0)
     check_positive("lr", config.lr)
+    check_choice("optimizer", config.optimizer, ("adam", "sgd"))
     if not config.hidden or any(not isinstance(h, int) or h < 1 for h in config.hidden):
         raise ConfigError("hidden", f"must be positive ints, got {config.hidden!r}.")
     check_choice("activation", config.activation, tuple(_ACTIVATIONS))
@@ -155,12 +173,19 @@ def check_dqn_config(config: DQNConfig) -> None:
         raise ConfigError(
             "q_input", f"'cell_onehot' needs a grid env, not {config.env!r}."
         )
+    check_int("frame_stack", config.frame_stack, 1)
+    if config.frame_stack > 1 and config.q_input != "coords":
+        raise ConfigError(
+            "frame_stack",
+            f"stacks the scaled observations of q_input='coords', not "
+            f"q_input={config.q_input!r}.",
+        )
     for name in ("eps_init", "eps_end"):
         check_number(name, getattr(config, name), high=1.0, closed="[]")
     check_int("eps_decay_frames", config.eps_decay_frames, 1)
     check_number("target_tau", config.target_tau, high=1.0, closed="(]")
     check_choice("loss_function", config.loss_function, ("smooth_l1", "l2"))
-    check_positive("max_grad_norm", config.max_grad_norm)
+    check_positive("max_grad_norm", config.max_grad_norm, allow_zero=True)
     check_choice("update_path", config.update_path, ("fast", "reference"))
     check_mixture_budget(config, batch_frames(config.frames_per_batch, config))
 
@@ -269,7 +294,7 @@ def _build_one_dqn(config: DQNConfig, env: EnvBase) -> Algorithm:
     loss_module.make_value_estimator(gamma=config.gamma)
     target_updater = SoftUpdate(loss_module, tau=config.target_tau)
     fast = config.update_path == "fast"
-    optimizer = torch.optim.Adam(loss_module.parameters(), lr=config.lr, fused=fast)
+    optimizer = make_dqn_optimizer(config, loss_module.parameters(), fused=fast)
 
     # The replay buffer (uniform sampling).
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.buffer_size))
@@ -301,6 +326,13 @@ def _build_one_dqn(config: DQNConfig, env: EnvBase) -> Algorithm:
     )
 
 
+def make_dqn_optimizer(config: DQNConfig, params, *, fused: bool = False):
+    """``config.optimizer`` at ``config.lr`` (``fused``: the fused kernel)."""
+    if config.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=config.lr, fused=fused)
+    return torch.optim.Adam(params, lr=config.lr, fused=fused)
+
+
 def reference_dqn_steps(config, actor, loss_module, target_updater, optimizer):
     """``steps(buffer) -> losses``: the gradient steps of one batch, TorchRL's way.
 
@@ -315,7 +347,8 @@ def reference_dqn_steps(config, actor, loss_module, target_updater, optimizer):
             loss = loss_module(sample)["loss"]
             optimizer.zero_grad()
             loss.backward()
-            nn.utils.clip_grad_norm_(loss_module.parameters(), config.max_grad_norm)
+            if config.max_grad_norm:
+                nn.utils.clip_grad_norm_(loss_module.parameters(), config.max_grad_norm)
             optimizer.step()
             target_updater.step()
             losses.append(loss.detach())
@@ -378,7 +411,8 @@ def fast_dqn_steps(config, actor, loss_module, target_updater, optimizer):
             loss = distance(chosen, td_target)
             optimizer.zero_grad()
             loss.backward()
-            nn.utils.clip_grad_norm_(params, config.max_grad_norm, foreach=True)
+            if config.max_grad_norm:
+                nn.utils.clip_grad_norm_(params, config.max_grad_norm, foreach=True)
             optimizer.step()
             target.data.lerp_(online, weight)
             losses[i] = loss.detach()

@@ -8,7 +8,7 @@ The training env (:func:`make_train_env`) is one batched env::
         | SerialEnv | ParallelEnv(num_envs, ResumableEnv(name)),  # its GymEnvs
         Compose([DoubleToFloat], RoundTransform(2),
                 <the intrinsic reward, replace_reward=True>,
-                RewardSum, StepCounter, ObservationNorm),
+                RewardSum, StepCounter, ObservationNorm, [CatFrames]),
     )
 
 which computes what ``make_env(name)`` computes for each sub-env (the float
@@ -28,6 +28,7 @@ import gymnasium as gym
 import torch
 from torchrl.data import Bounded, OneHot
 from torchrl.envs import (
+    CatFrames,
     Compose,
     EnvBase,
     GymEnv,
@@ -52,6 +53,7 @@ from torchrl_maxconddiv.transforms import RoundTransform
 
 __all__ = [
     "ResumableEnv",
+    "frame_stack",
     "make_eval_env",
     "make_probe_env",
     "make_train_env",
@@ -166,7 +168,9 @@ def make_train_env(
     over the episode (``episode_intrinsic_reward``, ``episode_extrinsic_reward``)
     and ``StepCounter`` its length (``step_count``). Bounded observations (maze,
     MountainCar) are also given in ``[-1, 1]`` as ``"observation_norm"``, which
-    the networks read; ``"observation"`` stays as the env gives it. The reward
+    the networks read; ``"observation"`` stays as the env gives it. With a
+    DQN's ``frame_stack`` > 1, :func:`frame_stack` adds the last observations
+    the networks read as ``"observation_stack"``. The reward
     transform is left in training mode (TorchRL puts a transform in eval mode
     when it is attached; ``RNDTransform`` only updates its statistics in
     training mode).
@@ -205,6 +209,9 @@ def make_train_env(
     probe.close()
     if norm is not None:
         transforms.append(norm)
+    stack = frame_stack(config, "observation" if norm is None else norm.out_keys[0])
+    if stack is not None:
+        transforms.append(stack)
     env = TransformedEnv(batched, Compose(*transforms))
     reward.train()
     env.set_seed(config.seed)
@@ -212,23 +219,41 @@ def make_train_env(
 
 
 def make_eval_env(config: RunConfig, seed: int) -> TransformedEnv:
-    """One env for evaluation: ``make_env(name, maxconddiv=False)`` (+ the norm).
+    """One env for evaluation: ``make_env(name, maxconddiv=False)`` (+ the norm,
+    + the frame stack).
 
     The evaluation counts states only: it needs no intrinsic reward.
     """
     base = make_env(config.env, seed=None, rounding=config.rounding, maxconddiv=False)
     norm = _observation_norm(base)
-    env = TransformedEnv(
-        base, Compose(norm) if norm is not None else Compose(), auto_unwrap=True
-    )
+    stack = frame_stack(config, "observation" if norm is None else norm.out_keys[0])
+    transforms = [t for t in (norm, stack) if t is not None]
+    env = TransformedEnv(base, Compose(*transforms), auto_unwrap=True)
     env.set_seed(seed)
     return env
 
 
+def frame_stack(config: RunConfig, in_key: str) -> CatFrames | None:
+    """``CatFrames`` of the last ``config.frame_stack`` (a DQN option) values of
+    ``in_key`` as ``"observation_stack"``, oldest first (a reset fills the
+    stack with the reset observation); ``None`` for 1 or no such option. Its
+    buffer is part of the env's ``state_dict``, which checkpoints keep."""
+    n = getattr(config, "frame_stack", 1)
+    if n == 1:
+        return None
+    return CatFrames(
+        N=n, dim=-1, in_keys=[in_key], out_keys=["observation_stack"], padding="same"
+    )
+
+
 def policy_in_key(env: EnvBase) -> str:
-    """The observation the networks read: ``"observation_norm"`` if the env has it."""
+    """The observation the networks read: ``"observation_stack"`` (frame
+    stacking), else ``"observation_norm"``, if the env has it."""
     keys = env.observation_spec.keys()
-    return "observation_norm" if "observation_norm" in keys else "observation"
+    for key in ("observation_stack", "observation_norm"):
+        if key in keys:
+            return key
+    return "observation"
 
 
 def random_policy(env: EnvBase) -> RandomPolicy:
