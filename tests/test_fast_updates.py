@@ -364,3 +364,45 @@ def test_fast_dqn_options_follow_the_reference_path(options):
         torch.testing.assert_close(runs["fast"][1][k], value, rtol=1e-4, atol=1e-6)
         moved = max(moved, (value - initial[k]).abs().max().item())
     assert moved > 1e-3
+
+
+@pytest.mark.parametrize("variant", ["paper", "tanh_normal"])
+def test_tensor_actor_collects_what_the_probabilistic_actor_collects(variant):
+    """A collector with PPO's fast collection policy gives the batch of the
+    same collector with the ``ProbabilisticActor``: same keys, same draws,
+    bit for bit (partial resets included); outside random exploration it is
+    the actor itself."""
+    from tensordict.nn import InteractionType, set_interaction_type
+    from torchrl.collectors import Collector
+
+    from torchrl_maxconddiv.trainers import PPOConfig
+    from torchrl_maxconddiv.trainers.ppo import build_ppo
+
+    batches = {}
+    for path in ("reference", "fast"):
+        torch.manual_seed(3)
+        config = PPOConfig(
+            env="hopper", num_envs=2, hidden=16, variant=variant,
+            update_path=path,
+        )  # fmt: skip
+        env = make_train_env(config)
+        algorithm = build_ppo(config, env)
+        policy = algorithm.collect_policy or algorithm.policy
+        assert (path == "fast") == (policy is not algorithm.policy)
+        collector = Collector(
+            env, policy, frames_per_batch=1100, total_frames=2200,
+            auto_register_policy_transforms=False,
+        )  # fmt: skip
+        batches[path] = torch.cat(list(collector), 0)
+        collector.shutdown()
+        if path == "fast":
+            td = env.reset()
+            with set_interaction_type(InteractionType.DETERMINISTIC):
+                fast = policy(td.clone())["action"]
+                actor = algorithm.policy(td.clone())["action"]
+            torch.testing.assert_close(fast, actor, rtol=0, atol=0)
+    reference, fast = batches["reference"], batches["fast"]
+    assert reference["next", "truncated"].any()  # episodes ended inside
+    assert set(fast.keys(True, True)) == set(reference.keys(True, True))
+    for key in reference.keys(True, True):
+        torch.testing.assert_close(fast[key], reference[key], rtol=0, atol=0)

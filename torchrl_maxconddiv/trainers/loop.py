@@ -81,6 +81,10 @@ class Algorithm:
         eval_policy: the policy evaluated and saved, when not ``policy``
             (the mixture methods' whole mixture).
         counts: ``() -> dict``: more entries of ``metrics.json``.
+        collect_policy: the module the collectors run, when not ``policy``: a
+            faster twin of it under the collectors' random exploration (same
+            parameters, same draws), such as PPO's
+            :class:`~torchrl_maxconddiv.trainers.ppo.TensorActor`.
     """
 
     policy: Callable | None
@@ -91,6 +95,7 @@ class Algorithm:
     frames: int | None = None
     eval_policy: Callable | None = None
     counts: Callable[[], Mapping[str, int]] | None = None
+    collect_policy: Callable | None = None
 
 
 def train_loop(
@@ -161,7 +166,7 @@ def _loop(config, run, build, checkpoint, stop_after_batches, on_batch=None):
     total_frames = config.frames if algorithm.frames is None else algorithm.frames
     collector = make_collector(
         config,
-        policy,
+        policy if algorithm.collect_policy is None else algorithm.collect_policy,
         frames_per_batch=algorithm.frames_per_batch,
         total_frames=total_frames,
         env=env,

@@ -36,12 +36,15 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import (
+    InteractionType,
     AddStateIndependentNormalScale,
     NormalParamExtractor,
     TensorDictModule,
     TensorDictModuleBase,
     TensorDictSequential,
+    interaction_type,
 )
 from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -83,6 +86,7 @@ from torchrl_maxconddiv.trainers.train_env import policy_in_key
 __all__ = [
     "SCALED_REWARD_METHODS",
     "PPOConfig",
+    "TensorActor",
     "build_ppo",
     "check_ppo_config",
     "fast_ppo_loss",
@@ -407,8 +411,13 @@ def _build_one_ppo(config: PPOConfig, env: EnvBase) -> Algorithm:
             loss = loss + out["loss_entropy"]
         return loss, out.select(*_LOGGED, strict=False).detach()
 
+    minibatch_keys = None  # all of the batch's
     if fast and not config.normalize_advantage:
         loss_of = fast_ppo_loss(config, policy, value, loss_module, policy_in_key(env))
+        # the buffer copies and indexes only what this loss reads
+        keys = loss_module.tensor_keys
+        minibatch_keys = [policy_in_key(env), keys.action, keys.sample_log_prob]
+        minibatch_keys += [keys.advantage, keys.value_target, keys.value]
 
     if config.compile:
         loss_of = torch.compile(loss_of)
@@ -443,6 +452,11 @@ def _build_one_ppo(config: PPOConfig, env: EnvBase) -> Algorithm:
                 optimizer.step()
             logs.append(logged)
 
+    def for_buffer(batch):
+        if minibatch_keys is not None:
+            batch = batch.select(*minibatch_keys)
+        return batch.reshape(-1)
+
     def update(batch, frames: int) -> dict[str, float]:
         logs = []
         if paper:
@@ -453,7 +467,7 @@ def _build_one_ppo(config: PPOConfig, env: EnvBase) -> Algorithm:
                 advantage(batch)
             adv = batch.get("advantage")
             batch.set("advantage", (adv - adv.mean()) / (adv.std() + 1e-3))
-            buffer.extend(batch.reshape(-1))
+            buffer.extend(for_buffer(batch))
             for _ in range(config.num_epochs):
                 minibatch_steps(logs)
             scalers[0].update(batch.get(policy_in_key(env)))
@@ -462,7 +476,7 @@ def _build_one_ppo(config: PPOConfig, env: EnvBase) -> Algorithm:
             for _ in range(config.num_epochs):
                 with torch.no_grad():
                     advantage(batch)
-                buffer.extend(batch.reshape(-1))
+                buffer.extend(for_buffer(batch))
                 minibatch_steps(logs)
         return {
             f"train/{key}": torch.stack([log[key] for log in logs]).mean().item()
@@ -474,34 +488,102 @@ def _build_one_ppo(config: PPOConfig, env: EnvBase) -> Algorithm:
         state["actor_optimizer"], state["critic_optimizer"] = optimizers
     else:
         state["optimizer"] = optimizers[0]
-    return Algorithm(policy, frames_per_batch, update, state=state)
+    return Algorithm(
+        policy,
+        frames_per_batch,
+        update,
+        state=state,
+        collect_policy=TensorActor(config, policy) if fast else None,
+    )
 
 
 def _tensor_networks(config: PPOConfig, policy, value):
     """``(dist_of, value_of)``: the actor's distribution and the critic's value
     of a ``[B, obs]`` tensor, through the modules (and parameters) of
     :func:`make_ppo_modules`' ``policy`` and ``value``, without tensordicts."""
+    params_of = _tensor_actor(config, policy)
     head = policy.module[-1]  # the probabilistic module: class and kwargs
     dist_class, dist_kwargs = head.distribution_class, dict(head.distribution_kwargs)
-    if config.variant == "paper":
-        scaler, mlp, scale = (m.module for m in policy.module[0].module)
-        critic = value.module[1].module  # the ValueOperator's MLP
 
-        def dist_of(obs):
-            loc, std = scale(mlp(scaler(obs)))
-            return dist_class(loc=loc, scale=std, **dist_kwargs)
+    def dist_of(obs):
+        params = params_of(obs)
+        return dist_class(loc=params["loc"], scale=params["scale"], **dist_kwargs)
+
+    if config.variant == "paper":
+        scaler = policy.module[0].module[0].module
+        critic = value.module[1].module  # the ValueOperator's MLP
 
         def value_of(obs):
             return critic(scaler(obs))
 
         return dist_of, value_of
-    actor, critic = policy.module[0].module, value.module
+    return dist_of, value.module
 
-    def dist_of(obs):
+
+def _tensor_actor(config: PPOConfig, policy):
+    """``params_of(obs) -> {key: tensor}``: what the actor's network part of
+    :func:`make_ppo_modules` writes (``"observation_scaled"`` for the paper
+    variant, ``"loc"``, ``"scale"``), computed on a ``[B, obs]`` tensor."""
+    if config.variant == "paper":
+        scaler, mlp, scale = (m.module for m in policy.module[0].module)
+
+        def params_of(obs):
+            scaled = scaler(obs)
+            loc, std = scale(mlp(scaled))
+            return {SCALED_KEY: scaled, "loc": loc, "scale": std}
+
+        return params_of
+    actor = policy.module[0].module
+
+    def params_of(obs):
         loc, std = actor(obs)
-        return dist_class(loc=loc, scale=std, **dist_kwargs)
+        return {"loc": loc, "scale": std}
 
-    return dist_of, critic
+    return params_of
+
+
+class TensorActor(TensorDictModuleBase):
+    """The collectors' policy of ``update_path="fast"``: ``policy``'s random
+    draw, computed on tensors.
+
+    Under ``InteractionType.RANDOM`` (what a collector sets) it writes what
+    :func:`make_ppo_modules`' ``ProbabilisticActor`` writes, with the same
+    draw from the same random stream: the networks' outputs, then
+    ``sample_and_log_prob`` of the same distribution (reparameterised where
+    it can be, as the actor does). The tensordict plumbing of the actor's
+    three modules and of the distribution's wrapper is the part of a
+    collection step this saves. Under any other interaction type (evaluation
+    is deterministic) it calls ``policy`` itself. It holds ``policy``, so
+    parameters and weight updates are shared.
+    """
+
+    def __init__(self, config: PPOConfig, policy: ProbabilisticActor) -> None:
+        super().__init__()
+        self.policy = policy
+        self.in_keys = list(policy.in_keys)
+        self.out_keys = list(policy.out_keys)
+        if len(self.in_keys) != 1:
+            raise ValueError(f"expected one observation key, got {self.in_keys}.")
+        head = policy.module[-1]
+        self._params_of = _tensor_actor(config, policy)
+        self._dist = (head.distribution_class, dict(head.distribution_kwargs))
+        self._action_key = head.out_keys[0]
+        self._log_prob_key = policy.log_prob_keys[0]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if interaction_type() is not InteractionType.RANDOM:
+            return self.policy(tensordict)
+        outputs = self._params_of(tensordict.get(self.in_keys[0]))
+        dist_class, dist_kwargs = self._dist
+        dist = dist_class(loc=outputs["loc"], scale=outputs["scale"], **dist_kwargs)
+        action, log_prob = sample_and_log_prob(
+            dist, torch.Size(), reparameterize=dist.has_rsample
+        )
+        outputs[self._action_key] = action
+        outputs[self._log_prob_key] = log_prob
+        for key, tensor in outputs.items():
+            tensordict.set(key, tensor)
+        return tensordict
 
 
 def fast_ppo_loss(
