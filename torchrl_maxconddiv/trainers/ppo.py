@@ -38,8 +38,8 @@ from typing import Any, Literal
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import (
-    InteractionType,
     AddStateIndependentNormalScale,
+    InteractionType,
     NormalParamExtractor,
     TensorDictModule,
     TensorDictModuleBase,
