@@ -229,13 +229,43 @@ def _lse(values, lo, hi):
 
 
 @njit(cache=True, error_model="numpy", fastmath={"reassoc", "nsz"})
+def _shifted_exp_sum(logs, top, lo, hi, tmp, out, bits):
+    """sum(exp(logs[lo:hi] - top)), vectorised (:func:`_vexp`; terms at or
+    below exp(PLAIN_EXP_MIN) of the largest count 0). ``tmp``, ``out`` [W]
+    and ``bits`` are scratch."""
+    for i in range(uintp(lo), uintp(hi)):
+        tmp[i] = logs[i] - top
+    _vexp(tmp, out, bits, lo, hi)
+    acc = 0.0
+    for i in range(uintp(lo), uintp(hi)):
+        acc += out[i]
+    return acc
+
+
+@njit(cache=True, error_model="numpy", fastmath={"reassoc", "nsz"})
 def _exact_sums(
-    log_k, log_kl, e_k, e_kl, s1, n_valid, n_former, mant, scale, err, j, halves=3
+    log_k,
+    log_kl,
+    e_k,
+    e_kl,
+    s1,
+    n_valid,
+    n_former,
+    mant,
+    scale,
+    err,
+    j,
+    halves,
+    tmp,
+    out,
+    bits,
 ):
     """Row ``j``'s sums A^F, B^F (``halves & 1``), A^C, B^C (``& 2``), exactly.
 
     ``log_*`` and ``e_* = exp(log_*)`` by slot; ages ``0..n_valid-1`` (slots
-    from ``s1``, mod W) are valid, the first ``n_former`` of them the former half.
+    from ``s1``, mod W) are valid, the first ``n_former`` of them the former
+    half. A sum below exp(LINEAR_MIN) is taken in the log domain, its
+    exponentials vectorised in the scratch ``tmp``, ``out`` ([W]) and ``bits``.
     """
     width = log_k.shape[0]
     for c in range(4):
@@ -256,12 +286,10 @@ def _exact_sums(
             continue
         top = -np.inf  # far apart: the sum in the log domain
         for lo, hi in _ranges(s1, a_lo, a_hi, width):
-            for i in range(lo, hi):
-                top = max(top, logs[i])
+            top = _max_range(logs, lo, hi, top)
         acc = 0.0
         for lo, hi in _ranges(s1, a_lo, a_hi, width):
-            for i in range(lo, hi):
-                acc += _exp(logs[i] - top)
+            acc += _shifted_exp_sum(logs, top, lo, hi, tmp, out, bits)
         mant[c, j], scale[c, j], err[c, j] = 1.0, top + math.log(acc), 8 * _EPS
 
 
@@ -494,10 +522,14 @@ def _slide_sums(ms, sc, er, s1, L1, full, move, log_k, log_kl, e_k, e_kl, eps_t)
 
 
 @njit(cache=True, error_model="numpy")
-def _new_rows(ms, sc, er, s1, L2, nf2, move, slot_m, slot_p, log_k, log_kl, e_k, e_kl):
+def _new_rows(
+    ms, sc, er, s1, L2, nf2, move, slot_m, slot_p, log_k, log_kl, e_k, e_kl, scratch
+):
     """Rows p and m exactly (phase 3), over the new ages 0..L2-1 (p is age
     L1): the kernel rows hold stale values at slot p (o, or nothing),
-    replaced here."""
+    replaced here. ``scratch``: :func:`_scratch`'s (its distance rows and
+    ``bits`` are free by now)."""
+    tmp, out, bits = scratch[0][0], scratch[0][1], scratch[5]
     if move:
         log_k[1, slot_p], log_kl[1, slot_p] = log_k[2, slot_m], log_kl[2, slot_m]
         e_k[1, slot_p], e_kl[1, slot_p] = e_k[2, slot_m], e_kl[2, slot_m]
@@ -508,15 +540,19 @@ def _new_rows(ms, sc, er, s1, L2, nf2, move, slot_m, slot_p, log_k, log_kl, e_k,
             1.0,
         )
         _exact_sums(
-            log_k[1], log_kl[1], e_k[1], e_kl[1], s1, L2, nf2, ms, sc, er, slot_m
-        )
+            log_k[1], log_kl[1], e_k[1], e_kl[1], s1, L2, nf2, ms, sc, er, slot_m,
+            3, tmp, out, bits,
+        )  # fmt: skip
     log_k[2, slot_p], log_kl[2, slot_p], e_k[2, slot_p], e_kl[2, slot_p] = (
         0.0,
         0.0,
         1.0,
         1.0,
     )
-    _exact_sums(log_k[2], log_kl[2], e_k[2], e_kl[2], s1, L2, nf2, ms, sc, er, slot_p)
+    _exact_sums(
+        log_k[2], log_kl[2], e_k[2], e_kl[2], s1, L2, nf2, ms, sc, er, slot_p,
+        3, tmp, out, bits,
+    )  # fmt: skip
 
 
 @njit(cache=True, error_model="numpy")
@@ -593,6 +629,9 @@ def _refresh(win, ms, sc, er, s1, L2, nf2, x_dim, cx, cy, rtol, scratch):
                     er,
                     j,
                     halves,
+                    sq[0],
+                    sq[1],
+                    bits,
                 )
     return n_stale
 
@@ -682,8 +721,9 @@ def step_kernel(state, z, active, x_dim, sigma, sigma_y, rtol, out, env_lo, env_
         )
         _slide_sums(ms, sc, er, s1, L1, full, move, log_k, log_kl, e_k, e_kl, eps_t)
         _new_rows(
-            ms, sc, er, s1, L2, nf2, move, slot_m, slot_p, log_k, log_kl, e_k, e_kl
-        )
+            ms, sc, er, s1, L2, nf2, move, slot_m, slot_p, log_k, log_kl, e_k, e_kl,
+            scratch,
+        )  # fmt: skip
         win[:, slot_p] = zc
         sqnorm[n, 0, slot_p] = zx
         sqnorm[n, 1, slot_p] = zy
