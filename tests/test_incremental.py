@@ -549,3 +549,70 @@ def test_random_walk_benchmark_data(scale):
         stepper(z[t], 23, 1.0, 1.0)
         refreshed += int(stepper.refreshed.sum()) if t >= 400 else 0
     assert (refreshed / 300 > 10) == (scale == 1.0)
+
+
+class TestTwoStacks:
+    """``KernelStepper(two_stacks=True)`` (the transform's): the current
+    half's cross sums of the former rows from suffix sums over a block of
+    columns plus the columns pushed since, never by subtraction."""
+
+    @staticmethod
+    def stepped(z, done, x_dim, width, two_stacks, between=None):
+        n_envs, steps, dim = z.shape
+        stepper = inc.KernelStepper(inc.init_state(n_envs, width, dim), two_stacks)
+        rewards, refreshed = [], 0
+        for t in range(steps):
+            if between is not None:
+                between(t, stepper)
+            rewards.append(stepper(z[:, t], x_dim, 1.0, 1.0))
+            refreshed += int(stepper.refreshed.sum())
+            inc.end_episodes(stepper.state, done[:, t], inplace=True)
+        return torch.stack(rewards, 1), refreshed
+
+    @pytest.mark.parametrize("seed", [0, 1])
+    def test_exact_rewards_with_few_refreshes(self, seed):
+        """A walk with steps of ~2 sigma: the oldest current transition
+        dominates every former row's cross sums, and leaves at each step.
+        Subtracting it refreshes most rows; the stacks give the same rewards
+        (the exact estimator's) with a fraction of the refreshes, across
+        episode ends and 50-sigma jumps (sums on a log scale)."""
+        z, done = random_rollout(
+            3, 400, 8, 2, seed=seed, p_done=0.004, p_jump=0.01, scale=4.0
+        )
+        expected = exact_rewards(z, done, 10, 40, 1.0, 1.0)
+        off, refreshed_off = self.stepped(z, done, 10, 40, False)
+        on, refreshed_on = self.stepped(z, done, 10, 40, True)
+        assert done.any() and (expected.abs() > 100).any()
+        torch.testing.assert_close(off, expected, rtol=1e-6, atol=1e-9)
+        torch.testing.assert_close(on, expected, rtol=1e-6, atol=1e-9)
+        torch.testing.assert_close(on, off, rtol=1e-12, atol=1e-12)
+        assert refreshed_off > 2000 and refreshed_on < 0.5 * refreshed_off
+
+    def test_windows_changed_outside_the_kernel(self):
+        """Some transitions pushed by the torch step on the same tensors,
+        windows emptied, ``invalidate`` calls, between the kernel's steps:
+        the stacks notice (or are told), are rebuilt, and every reward is
+        the exact estimator's. (A window of 160: the torch steps fall in
+        windows still filling, where no transition leaves.)"""
+        z, done = random_rollout(2, 400, 8, 2, seed=3, p_done=0.005, scale=4.0)
+        expected = exact_rewards(z, done, 10, 160, 1.0, 1.0)
+        stepper = inc.KernelStepper(inc.init_state(2, 160, z.shape[-1]), True)
+        got, refreshed = [], 0
+        for t in range(z.shape[1]):
+            if t % 37 == 36:  # this one by the torch step, into the same tensors
+                new, reward = inc.step(
+                    stepper.state, z[:, t], 10, 1.0, 1.0, backend="torch"
+                )
+                for held, value in zip(stepper.state, new, strict=True):
+                    held.copy_(value)
+            else:
+                if t % 53 == 52:
+                    stepper.invalidate()
+                reward = stepper(z[:, t], 10, 1.0, 1.0)
+                refreshed += int(stepper.refreshed.sum())
+            got.append(reward)
+            inc.end_episodes(stepper.state, done[:, t], inplace=True)
+        assert done.any()
+        torch.testing.assert_close(torch.stack(got, 1), expected, rtol=1e-6, atol=1e-9)
+        _, refreshed_off = self.stepped(z, done, 10, 160, False)
+        assert refreshed < 0.5 * refreshed_off  # the stacks were on

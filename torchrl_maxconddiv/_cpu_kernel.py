@@ -485,10 +485,12 @@ def _push(state, n, z, x_dim, cx, cy, zc):
 
 
 @njit(cache=True, error_model="numpy")
-def _slide_sums(ms, sc, er, s1, L1, full, move, log_k, log_kl, e_k, e_kl, eps_t):
+def _slide_sums(ms, sc, er, s1, L1, full, move, log_k, log_kl, e_k, e_kl, eps_t, c_lo):
     """Every remaining row's sums (phase 2): o leaves F, m moves C -> F, p
     enters C (row m's own sums are recomputed after). Plain sums vectorised,
-    then those on a log scale (rare: far-apart data) one by one."""
+    then those on a log scale (rare: far-apart data) one by one. A^C and B^C
+    only of the rows of age ``c_lo`` on (the others come from the two stacks,
+    :func:`_ts_step`, when ``c_lo`` > 0)."""
     width = ms.shape[1]
     f_o = 1.0 if full else 0.0
     f_m = 1.0 if move else 0.0
@@ -498,26 +500,28 @@ def _slide_sums(ms, sc, er, s1, L1, full, move, log_k, log_kl, e_k, e_kl, eps_t)
             ms[0], sc[0], er[0], lo, hi, f_o, e_k[0], f_m, e_k[1], eps_t
         )
         n_log += _plain_updates(
-            ms[1], sc[1], er[1], lo, hi, f_m, e_k[1], 1.0, e_k[2], eps_t
-        )
-        n_log += _plain_updates(
             ms[2], sc[2], er[2], lo, hi, f_o, e_kl[0], f_m, e_kl[1], eps_t
+        )
+    for lo, hi in _ranges(s1, min(c_lo, L1), L1, width):
+        n_log += _plain_updates(
+            ms[1], sc[1], er[1], lo, hi, f_m, e_k[1], 1.0, e_k[2], eps_t
         )
         n_log += _plain_updates(
             ms[3], sc[3], er[3], lo, hi, f_m, e_kl[1], 1.0, e_kl[2], eps_t
         )
     for a in range(L1 if n_log else 0):
         j = _slot(s1, a, width)
+        cross = a >= c_lo  # A^C, B^C here (else from the two stacks)
         lko, lklo, eko, eklo = log_k[0, j], log_kl[0, j], e_k[0, j], e_kl[0, j]
         lkm, lklm, ekm, eklm = log_k[1, j], log_kl[1, j], e_k[1, j], e_kl[1, j]
         lkp, lklp, ekp, eklp = log_k[2, j], log_kl[2, j], e_k[2, j], e_kl[2, j]
         if sc[0, j] != 0.0:
             _update(ms, sc, er, 0, j, full, lko, eko, move, lkm, ekm, eps_t)
-        if sc[1, j] != 0.0:
+        if cross and sc[1, j] != 0.0:
             _update(ms, sc, er, 1, j, move, lkm, ekm, True, lkp, ekp, eps_t)
         if sc[2, j] != 0.0:
             _update(ms, sc, er, 2, j, full, lklo, eklo, move, lklm, eklm, eps_t)
-        if sc[3, j] != 0.0:
+        if cross and sc[3, j] != 0.0:
             _update(ms, sc, er, 3, j, move, lklm, eklm, True, lklp, eklp, eps_t)
 
 
@@ -676,8 +680,173 @@ def _divergence(ms, sc, s1, L2, nf2, scratch):
     return (total[0] - total[1]) + (total[2] - total[3])
 
 
+# -- The current half's cross sums without subtraction (the "two stacks") --
+#
+# Every row's A^C and B^C lose the oldest current transition, m, when it
+# moves to the former half. On data whose kernel sums are dominated by
+# neighbours in time (a random walk with steps of the order of sigma) that
+# term dominates the cross sums of every former row, so that subtracting it
+# cancels them all and the step refreshes most of the former half, O(tau^2 d).
+# The two stacks hold those sums as sums of positive terms only: at a
+# rebuild, the current half's columns become the *front block*, and for each
+# row of the window and each offset ``o`` the suffix sum over the block's
+# columns ``o..`` (SUF); the columns pushed since are the *back stack*, whose
+# sum per row (RUN) only grows. A former row's cross sum is then SUF at the
+# number of block columns that moved to the former half, plus RUN: exact,
+# whatever left. The block is rebuilt (from the window) when its last column
+# has moved; rows pushed after a rebuild are current rows until the next one.
+# Each sum is held as ``(m, c)``, value ``m * exp(c)``, ``m >= 1`` (a
+# streaming logsumexp), so far-apart data cannot underflow. Cost: one kernel
+# row per step amortised (a rebuild sweeps the block's columns), and
+# 4 (W / 2 + 2) W doubles per env.
+
+# ts_meta columns
+_TS_VALID, _TS_FIRST, _TS_LEN, _TS_PTR, _TS_START, _TS_LENGTH, _TS_ON = range(7)
+#: The stacks cost about as much per step as refreshing 4 to 5 rows, so an env
+#: takes them (for the rest of its episode) once the refreshed rows per step,
+#: averaged with weight TS_DECAY per step, exceed TS_ON_ROWS; never on the
+#: MuJoCo envs' random-action windows (``benchmarks/walk_refresh.py``).
+TS_DECAY = 0.95
+TS_ON_ROWS = 6.0
+
+
 @njit(cache=True, error_model="numpy")
-def step_kernel(state, z, active, x_dim, sigma, sigma_y, rtol, out, env_lo, env_hi):
+def _log_rows(window, queries, s1, n, x_dim, cx, cy, sq, log_k, log_kl, nq):
+    """log K and log KL of the first ``nq`` queries over ages ``< n`` (the
+    logs of :func:`_kernel_rows`, without their exponentials)."""
+    width = window.shape[1]
+    for lo, hi in ((s1, min(s1 + n, width)), (0, max(s1 + n - width, 0))):
+        if hi <= lo:
+            continue
+        _sqdist(window, queries, 1 if nq == 1 else 3, lo, hi, x_dim, sq)
+        for r in range(uintp(nq)):
+            for j in range(uintp(lo), uintp(hi)):
+                log_k[r, j] = -cx * sq[2 * r, j]
+                log_kl[r, j] = log_k[r, j] - cy * sq[2 * r + 1, j]
+
+
+@njit(cache=True, error_model="numpy")
+def _fold(m_in, c_in, logs, m_out, c_out, lo, hi, x, out, bits):
+    """``(m_out, c_out)[j] = (m_in, c_in)[j] + exp(logs[j])`` on slots
+    ``lo..hi-1``, as streaming logsumexps (an empty sum is ``(0, FLOOR)``);
+    the exponentials vectorised (:func:`_vexp`, scratch ``x``, ``out``,
+    ``bits``)."""
+    for j in range(uintp(lo), uintp(hi)):
+        x[j] = -abs(logs[j] - c_in[j])
+    _vexp(x, out, bits, lo, hi)
+    for j in range(uintp(lo), uintp(hi)):
+        e, m, c, v = out[j], m_in[j], c_in[j], logs[j]
+        below = v <= c
+        m_out[j] = m + e if below else m * e + 1.0
+        c_out[j] = c if below else v
+
+
+@njit(cache=True, error_model="numpy")
+def _ts_rebuild(win, s1, L2, nf2, x_dim, cx, cy, scratch, ts, n):
+    """The current half (ages ``nf2..L2-1``) as the front block of env ``n``:
+    the suffix sums of every window row over its columns, an empty back
+    stack."""
+    suf_km, suf_kc, suf_lm, suf_lc = ts[0][n], ts[1][n], ts[2][n], ts[3][n]
+    run_km, run_kc, run_lm, run_lc = ts[4][n], ts[5][n], ts[6][n], ts[7][n]
+    meta = ts[8][n]
+    sq, log_k, log_kl, bits, queries = (
+        scratch[0], scratch[1], scratch[2], scratch[5], scratch[6]
+    )  # fmt: skip
+    width = win.shape[1]
+    n_block = L2 - nf2
+    first = _slot(s1, nf2, width)
+    for j in range(width):
+        suf_km[n_block, j], suf_kc[n_block, j] = 0.0, FLOOR
+        suf_lm[n_block, j], suf_lc[n_block, j] = 0.0, FLOOR
+        run_km[j], run_kc[j], run_lm[j], run_lc[j] = 0.0, FLOOR, 0.0, FLOOR
+    o = n_block
+    while o > 0:  # columns from the newest, three per sweep
+        nq = min(3, o)
+        for r in range(nq):
+            slot = _slot(first, o - 1 - r, width)
+            for k in range(win.shape[0]):
+                queries[r, k] = win[k, slot]
+        _log_rows(win, queries, s1, L2, x_dim, cx, cy, sq, log_k, log_kl, nq)
+        for r in range(nq):
+            q = o - 1 - r
+            for lo, hi in _ranges(s1, 0, L2, width):
+                _fold(
+                    suf_km[q + 1], suf_kc[q + 1], log_k[r], suf_km[q], suf_kc[q],
+                    lo, hi, sq[0], sq[1], bits,
+                )  # fmt: skip
+                _fold(
+                    suf_lm[q + 1], suf_lc[q + 1], log_kl[r], suf_lm[q], suf_lc[q],
+                    lo, hi, sq[0], sq[1], bits,
+                )  # fmt: skip
+        o -= nq
+    meta[_TS_VALID], meta[_TS_FIRST] = 1, first
+    meta[_TS_LEN], meta[_TS_PTR] = n_block, 0
+
+
+@njit(cache=True, error_model="numpy")
+def _ts_cross_sums(ms, sc, er, suf_m, suf_c, run_m, run_c, c, lo, hi, x, out, bits):
+    """Sum ``c`` (A^C or B^C) of rows ``lo..hi-1`` from the two stacks:
+    ``suf_*`` is the front block's suffix at the current offset, ``run_*``
+    the back stack. Plain (scale 0) when its log scale is at least
+    LINEAR_MIN, as an exact sum."""
+    for j in range(uintp(lo), uintp(hi)):
+        x[j] = -abs(suf_c[j] - run_c[j])
+    _vexp(x, out, bits, lo, hi)
+    for j in range(uintp(lo), uintp(hi)):
+        e, m1, c1, m2, c2 = out[j], suf_m[j], suf_c[j], run_m[j], run_c[j]
+        first = c1 >= c2
+        m = m1 + m2 * e if first else m1 * e + m2
+        x[j] = c1 if first else c2
+        out[j] = m
+    for j in range(uintp(lo), uintp(hi)):  # the scales, for the plain ones
+        ms[c, j] = out[j]
+        sc[c, j] = x[j]
+    _vexp(x, out, bits, lo, hi)
+    for j in range(uintp(lo), uintp(hi)):
+        m, scale = ms[c, j], sc[c, j]
+        plain = scale >= LINEAR_MIN
+        value = m * out[j]
+        ms[c, j] = value if plain else m
+        sc[c, j] = 0.0 if plain else scale
+        er[c, j] = 8 * _EPS * (value if plain else m)
+
+
+@njit(cache=True, error_model="numpy")
+def _ts_step(ms, sc, er, s1, L1, nf2, move, slot_m, log_k, log_kl, scratch, ts, n):
+    """Phase 3b: m left the front block (if it moved), p joins the back
+    stack, and the former rows' A^C, B^C are read from the two stacks.
+    Returns False (the stacks are then invalid) if m is not the block's
+    next column."""
+    meta = ts[8][n]
+    width = ms.shape[1]
+    if move:
+        if slot_m != _slot(meta[_TS_FIRST], meta[_TS_PTR], width):
+            meta[_TS_VALID] = 0
+            return False
+        meta[_TS_PTR] += 1
+    sq, bits = scratch[0], scratch[5]
+    run_km, run_kc, run_lm, run_lc = ts[4][n], ts[5][n], ts[6][n], ts[7][n]
+    for lo, hi in _ranges(s1, 0, L1, width):  # p's kernel row: row 2
+        _fold(run_km, run_kc, log_k[2], run_km, run_kc, lo, hi, sq[0], sq[1], bits)
+        _fold(run_lm, run_lc, log_kl[2], run_lm, run_lc, lo, hi, sq[0], sq[1], bits)
+    ptr = meta[_TS_PTR]
+    suf_km, suf_kc, suf_lm, suf_lc = ts[0][n], ts[1][n], ts[2][n], ts[3][n]
+    for lo, hi in _ranges(s1, 0, nf2, width):
+        _ts_cross_sums(
+            ms, sc, er, suf_km[ptr], suf_kc[ptr], run_km, run_kc, 1, lo, hi,
+            sq[0], sq[1], bits,
+        )  # fmt: skip
+        _ts_cross_sums(
+            ms, sc, er, suf_lm[ptr], suf_lc[ptr], run_lm, run_lc, 3, lo, hi,
+            sq[0], sq[1], bits,
+        )  # fmt: skip
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def step_kernel(
+    state, z, active, x_dim, sigma, sigma_y, rtol, out, env_lo, env_hi, ts, use_ts
+):
     """One step of envs ``env_lo..env_hi-1``, in place; see
     :func:`torchrl_maxconddiv.incremental.step`.
 
@@ -687,8 +856,11 @@ def step_kernel(state, z, active, x_dim, sigma, sigma_y, rtol, out, env_lo, env_
     is ``(reward, refreshed)``: ``reward[n]`` gets the divergence,
     ``refreshed[n]`` the number of rows recomputed exactly because of their
     error bound. The phases: :func:`_push`, the kernel rows of o, m, p,
-    :func:`_slide_sums`, :func:`_new_rows`, :func:`_refresh`, clearing the
-    slots outside the window, :func:`_divergence`.
+    :func:`_slide_sums`, :func:`_new_rows`, with ``use_ts`` the two stacks
+    (:func:`_ts_step`; ``ts`` their arrays, rebuilt by :func:`_ts_rebuild`
+    when their block is used up or the window changed outside this kernel),
+    :func:`_refresh`, clearing the slots outside the window,
+    :func:`_divergence`.
     """
     window, sqnorm, start, length = state[0], state[2], state[3], state[4]
     mant, scale, err = state[5], state[6], state[7]
@@ -710,6 +882,16 @@ def step_kernel(state, z, active, x_dim, sigma, sigma_y, rtol, out, env_lo, env_
         )
         slot_m = (s1 + nf) % width
         slot_p = (s1 + L1) % width
+        ts_on = False
+        if use_ts:
+            meta = ts[8][n]
+            if L1 == 0:  # a new episode: its own choice
+                meta[_TS_ON], ts[9][n] = 0, 0.0
+            same = meta[_TS_START] == s and meta[_TS_LENGTH] == length[n]
+            ts_on = meta[_TS_ON] == 1 and meta[_TS_VALID] == 1 and same and L1 > 0
+            if ts_on and move:  # m must be the front block's next column
+                ts_on = slot_m == _slot(meta[_TS_FIRST], meta[_TS_PTR], width)
+            meta[_TS_VALID] = 1 if ts_on else 0
 
         # kernel rows of o (leaving), m (moving C -> F), p (new) over ages < L1
         for k in range(dim):
@@ -719,11 +901,18 @@ def step_kernel(state, z, active, x_dim, sigma, sigma_y, rtol, out, env_lo, env_
         _kernel_rows(
             win, queries, s1, L1, x_dim, cx, cy, sq, log_k, log_kl, e_k, e_kl, bits
         )
-        _slide_sums(ms, sc, er, s1, L1, full, move, log_k, log_kl, e_k, e_kl, eps_t)
+        _slide_sums(
+            ms, sc, er, s1, L1, full, move, log_k, log_kl, e_k, e_kl, eps_t,
+            nf2 if ts_on else 0,
+        )  # fmt: skip
         _new_rows(
             ms, sc, er, s1, L2, nf2, move, slot_m, slot_p, log_k, log_kl, e_k, e_kl,
             scratch,
         )  # fmt: skip
+        if ts_on:
+            _ts_step(
+                ms, sc, er, s1, L1, nf2, move, slot_m, log_k, log_kl, scratch, ts, n
+            )
         win[:, slot_p] = zc
         sqnorm[n, 0, slot_p] = zx
         sqnorm[n, 1, slot_p] = zy
@@ -736,6 +925,14 @@ def step_kernel(state, z, active, x_dim, sigma, sigma_y, rtol, out, env_lo, env_
                 ms[c, j], sc[c, j], er[c, j] = 0.0, FLOOR, 0.0
         start[n] = s1
         length[n] = L2
+        if use_ts:
+            meta = ts[8][n]
+            ts[9][n] = TS_DECAY * ts[9][n] + (1.0 - TS_DECAY) * refreshed[n]
+            if ts[9][n] > TS_ON_ROWS:
+                meta[_TS_ON] = 1
+            if meta[_TS_ON] == 1 and (not ts_on or meta[_TS_PTR] == meta[_TS_LEN]):
+                _ts_rebuild(win, s1, L2, nf2, x_dim, cx, cy, scratch, ts, n)
+            meta[_TS_START], meta[_TS_LENGTH] = s1, L2
         if L2 >= 2:
             reward[n] = _divergence(ms, sc, s1, L2, nf2, scratch)
 
@@ -815,7 +1012,19 @@ def _end_windows(length, ends, reward):
 
 @njit(cache=True, error_model="numpy", parallel=True)
 def step_and_end(
-    state, z, active, ends, x_dim, sigma, sigma_y, rtol, reward, refreshed, n_chunks
+    state,
+    z,
+    active,
+    ends,
+    x_dim,
+    sigma,
+    sigma_y,
+    rtol,
+    reward,
+    refreshed,
+    ts,
+    use_ts,
+    n_chunks,
 ):
     """:func:`step_kernel` of the ``active`` envs, split into ``n_chunks``
     parallel chunks (same arithmetic per env, bit-identical), then empties the
@@ -829,23 +1038,38 @@ def step_and_end(
     out = (reward, refreshed)
     for c in prange(n_chunks):
         lo, hi = c * n_envs // n_chunks, (c + 1) * n_envs // n_chunks
-        step_kernel(state, z, active, x_dim, sigma, sigma_y, rtol, out, lo, hi)
+        step_kernel(
+            state, z, active, x_dim, sigma, sigma_y, rtol, out, lo, hi, ts, use_ts
+        )
     return _end_windows(state[4], ends, reward)
 
 
 @njit(cache=True, error_model="numpy")
 def step_and_end_serial(
-    state, z, active, ends, x_dim, sigma, sigma_y, rtol, reward, refreshed, n_chunks
+    state,
+    z,
+    active,
+    ends,
+    x_dim,
+    sigma,
+    sigma_y,
+    rtol,
+    reward,
+    refreshed,
+    ts,
+    use_ts,
+    n_chunks,
 ):
     """:func:`step_and_end` in the calling thread (``n_chunks`` is ignored)."""
     out = (reward, refreshed)
-    step_kernel(state, z, active, x_dim, sigma, sigma_y, rtol, out, 0, z.shape[0])
+    n = z.shape[0]
+    step_kernel(state, z, active, x_dim, sigma, sigma_y, rtol, out, 0, n, ts, use_ts)
     return _end_windows(state[4], ends, reward)
 
 
 @njit(cache=True, error_model="numpy")
 def _trajectory_chunk(
-    state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, lo, hi
+    state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, ts, use_ts, lo, hi
 ):
     """Envs ``lo:hi`` of :func:`trajectory_step` through all ``T`` steps."""
     steps, n_envs = z.shape[0], z.shape[1]
@@ -856,7 +1080,9 @@ def _trajectory_chunk(
         refreshed[n] = 0
     for t in range(steps):
         out = (reward[t], step_refreshed)
-        step_kernel(state, z[t], active, x_dim, sigma, sigma_y, rtol, out, lo, hi)
+        step_kernel(
+            state, z[t], active, x_dim, sigma, sigma_y, rtol, out, lo, hi, ts, use_ts
+        )
         for n in range(lo, hi):
             refreshed[n] += step_refreshed[n]
             if done[t, n]:
@@ -874,7 +1100,7 @@ def _all_finite(reward):
 
 @njit(cache=True, error_model="numpy", parallel=True)
 def trajectory_step(
-    state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, n_chunks
+    state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, ts, use_ts, n_chunks
 ):
     """``T`` steps of every env: ``z`` ``[T, N, d]`` float64, ``done`` ``[T, N]``
     bool (an env's window is emptied after a step where it is set).
@@ -890,19 +1116,22 @@ def trajectory_step(
         lo = c * n_envs // n_chunks
         hi = (c + 1) * n_envs // n_chunks
         _trajectory_chunk(
-            state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, lo, hi
-        )
+            state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, ts,
+            use_ts, lo, hi,
+        )  # fmt: skip
     return _all_finite(reward)
 
 
 @njit(cache=True, error_model="numpy")
 def trajectory_step_serial(
-    state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, n_chunks
+    state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, ts, use_ts, n_chunks
 ):
     """:func:`trajectory_step` in the calling thread (``n_chunks`` is ignored)."""
+    n = z.shape[1]
     _trajectory_chunk(
-        state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, 0, z.shape[1]
-    )
+        state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, ts, use_ts,
+        0, n,
+    )  # fmt: skip
     return _all_finite(reward)
 
 
@@ -934,6 +1163,25 @@ def set_threads(n: int) -> None:
         _threads[0] = n
 
 
+#: The most memory the two stacks of one stepper may take (zeroed pages: the
+#: memory of an env is touched only once its stacks are on).
+TWO_STACKS_MAX_BYTES = 1 << 30
+
+
+def two_stack_arrays(n_envs: int, width: int) -> tuple:
+    """The two stacks of ``n_envs`` envs of window ``width`` (see
+    :func:`_ts_rebuild`): the front block's suffix sums ``(m, c)`` of K and
+    KL, ``[N, W // 2 + 2, W]`` each, the back stack's ``[N, W]``, per env
+    (valid, first slot, block length, offset, start and length as seen after
+    its last step, on) and the running mean of its refreshed rows.
+    ``n_envs = 0``: empty arrays (no stacks)."""
+    rows = width // 2 + 2
+    suf = tuple(np.zeros((n_envs, rows, width)) for _ in range(4))
+    run = tuple(np.zeros((n_envs, width)) for _ in range(4))
+    meta = np.zeros((max(n_envs, 1), 7), dtype=np.int64)
+    return (*suf, *run, meta, np.zeros(max(n_envs, 1)))
+
+
 def kernel_applies(state) -> bool:
     """Whether the kernel can step ``state`` (a SlidingState): float64 CPU
     tensors that need no gradient."""
@@ -963,6 +1211,16 @@ class KernelStepper:
         state (SlidingState): a float64 CPU state
             (:func:`~torchrl_maxconddiv.incremental.init_state`), stepped in
             place.
+        two_stacks (bool, optional): hold the current half's cross sums of
+            the former rows in two stacks (suffix sums of a block of columns,
+            and the sum of the columns pushed since) once an env's refreshes
+            pass :data:`TS_ON_ROWS` rows per step: the same rewards, with a
+            cost per step that no longer grows with the data's refreshes (a
+            random walk with steps of the order of sigma refreshes most of
+            the former half at every step). For steppers kept across steps,
+            as :class:`~torchrl_maxconddiv.engine.KernelEngine`'s; off past
+            :data:`TWO_STACKS_MAX_BYTES` (``32 N (W / 2 + 2) W`` bytes).
+            Defaults to ``False``.
 
     Examples:
         >>> import torch
@@ -975,7 +1233,7 @@ class KernelStepper:
         ([8, 8], torch.Size([2]))
     """
 
-    def __init__(self, state) -> None:
+    def __init__(self, state, two_stacks: bool = False) -> None:
         if not kernel_applies(state):
             raise ValueError(
                 "backend='cpu_kernel' needs a float64 state on the CPU "
@@ -995,6 +1253,16 @@ class KernelStepper:
         self._everyone2d = np.ones((n_envs, 1), dtype=bool)
         self._no_end = np.zeros((n_envs, 0), dtype=bool)
         self._max_threads = max_threads()
+        width = state.mant.shape[2]
+        stack_bytes = 32 * n_envs * (width // 2 + 2) * width
+        self.two_stacks = bool(two_stacks) and stack_bytes <= TWO_STACKS_MAX_BYTES
+        self._ts = two_stack_arrays(n_envs if self.two_stacks else 0, width)
+
+    def invalidate(self) -> None:
+        """Forget the two stacks (they are rebuilt at each env's next step):
+        for a caller that wrote the state's windows itself. (A change of an
+        env's ``start`` or ``length`` is noticed without it.)"""
+        self._ts[8][:, _TS_VALID] = 0
 
     @property
     def refreshed(self) -> np.ndarray:
@@ -1165,5 +1433,7 @@ class KernelStepper:
             float(rtol),
             reward,
             self._refreshed,
+            self._ts,
+            self.two_stacks,
             threads,
         )

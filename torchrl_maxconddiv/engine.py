@@ -205,7 +205,7 @@ class KernelEngine(Engine):
 
     def __init__(self, state, tau, sigma, sigma_y) -> None:
         super().__init__(state, tau, sigma, sigma_y)
-        self.stepper = KernelStepper(self._sliding())
+        self.stepper = KernelStepper(self._sliding(), two_stacks=True)
 
     def step(self, s_t, a_t, s_next, ended, step_mask):
         if any(t.dtype not in _GATHERED for t in (s_t, a_t, s_next)):
