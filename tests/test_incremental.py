@@ -570,14 +570,12 @@ class TestTwoStacks:
         return torch.stack(rewards, 1), refreshed
 
     @pytest.mark.parametrize("seed", [0, 1])
-    def test_exact_rewards_with_few_refreshes(self, seed):
-        """A walk with steps of ~2 sigma: the oldest current transition
-        dominates every former row's cross sums, and leaves at each step.
-        Subtracting it refreshes most rows; the stacks give the same rewards
-        (the exact estimator's) with a fraction of the refreshes, across
-        episode ends and 50-sigma jumps (sums on a log scale)."""
+    def test_exact_rewards_across_resets_and_jumps(self, seed):
+        """Episode ends and 50-sigma jumps (sums on a log scale) in a walk
+        whose steps are ~2 sigma: the stacks give the exact estimator's
+        rewards, and those of the kernel without them."""
         z, done = random_rollout(
-            3, 400, 8, 2, seed=seed, p_done=0.004, p_jump=0.01, scale=4.0
+            3, 800, 8, 2, seed=seed, p_done=0.002, p_jump=0.01, scale=4.0
         )
         expected = exact_rewards(z, done, 10, 40, 1.0, 1.0)
         off, refreshed_off = self.stepped(z, done, 10, 40, False)
@@ -586,17 +584,35 @@ class TestTwoStacks:
         torch.testing.assert_close(off, expected, rtol=1e-6, atol=1e-9)
         torch.testing.assert_close(on, expected, rtol=1e-6, atol=1e-9)
         torch.testing.assert_close(on, off, rtol=1e-12, atol=1e-12)
-        assert refreshed_off > 2000 and refreshed_on < 0.5 * refreshed_off
+        assert refreshed_on < 0.8 * refreshed_off  # the stacks were on
+
+    def test_refreshes_drop_where_the_oldest_current_dominates(self):
+        """The same walk in one episode without jumps: the oldest current
+        transition dominates every former row's cross sums and leaves at each
+        step. Subtracting it refreshes most former rows; the stacks, once on,
+        almost none, with the exact rewards."""
+        z, done = random_rollout(2, 600, 8, 2, seed=4, p_done=0.0, p_jump=0.0,
+                                 scale=4.0)  # fmt: skip
+        expected = exact_rewards(z, done, 10, 100, 1.0, 1.0)
+        off, refreshed_off = self.stepped(z, done, 10, 100, False)
+        on, refreshed_on = self.stepped(z, done, 10, 100, True)
+        torch.testing.assert_close(on, expected, rtol=1e-6, atol=1e-9)
+        torch.testing.assert_close(on, off, rtol=1e-12, atol=1e-12)
+        assert refreshed_off / (2 * 600) > 15  # rows per env-step
+        assert refreshed_on < 0.25 * refreshed_off
 
     def test_windows_changed_outside_the_kernel(self):
         """Some transitions pushed by the torch step on the same tensors,
         windows emptied, ``invalidate`` calls, between the kernel's steps:
         the stacks notice (or are told), are rebuilt, and every reward is
-        the exact estimator's. (A window of 160: the torch steps fall in
+        the exact estimator's. (A window of 300: the torch steps fall in
         windows still filling, where no transition leaves.)"""
-        z, done = random_rollout(2, 400, 8, 2, seed=3, p_done=0.005, scale=4.0)
-        expected = exact_rewards(z, done, 10, 160, 1.0, 1.0)
-        stepper = inc.KernelStepper(inc.init_state(2, 160, z.shape[-1]), True)
+        z, done = random_rollout(
+            1, 450, 8, 2, seed=3, p_done=0.0, p_jump=0.0, scale=4.0
+        )
+        done[:, 380] = True  # one episode end, after the window filled
+        expected = exact_rewards(z, done, 10, 300, 1.0, 1.0)
+        stepper = inc.KernelStepper(inc.init_state(1, 300, z.shape[-1]), True)
         got, refreshed = [], 0
         for t in range(z.shape[1]):
             if t % 37 == 36:  # this one by the torch step, into the same tensors
@@ -614,5 +630,5 @@ class TestTwoStacks:
             inc.end_episodes(stepper.state, done[:, t], inplace=True)
         assert done.any()
         torch.testing.assert_close(torch.stack(got, 1), expected, rtol=1e-6, atol=1e-9)
-        _, refreshed_off = self.stepped(z, done, 10, 160, False)
+        _, refreshed_off = self.stepped(z, done, 10, 300, False)
         assert refreshed < 0.5 * refreshed_off  # the stacks were on

@@ -702,12 +702,13 @@ def _divergence(ms, sc, s1, L2, nf2, scratch):
 
 # ts_meta columns
 _TS_VALID, _TS_FIRST, _TS_LEN, _TS_PTR, _TS_START, _TS_LENGTH, _TS_ON = range(7)
-#: The stacks cost about as much per step as refreshing 4 to 5 rows, so an env
-#: takes them (for the rest of its episode) once the refreshed rows per step,
-#: averaged with weight TS_DECAY per step, exceed TS_ON_ROWS; never on the
-#: MuJoCo envs' random-action windows (``benchmarks/walk_refresh.py``).
-TS_DECAY = 0.95
-TS_ON_ROWS = 6.0
+#: The stacks cost about as much per step as refreshing 5 to 10 rows, so an
+#: env takes them (for the rest of its episode) once its refreshed rows per
+#: step, averaged with weight TS_DECAY per step, exceed TS_ON_ROWS: never on
+#: the MuJoCo envs' random-action windows, whose refreshes come in bursts
+#: (``benchmarks/walk_refresh.py``).
+TS_DECAY = 0.99
+TS_ON_ROWS = 12.0
 
 
 @njit(cache=True, error_model="numpy")
