@@ -64,10 +64,11 @@ CASES = {
         dict(env="mountaincar", frames=4000, init_random_frames=500),
     ),
     # the PPO of the issue (4 envs, tanh-Normal); ``variant`` is set where the
-    # package has it (the code before had only this PPO)
+    # package has it (the code before had only this PPO, with 4 envs by
+    # default: the paper variant's default is 1)
     "ppo_halfcheetah": (
         "PPOConfig",
-        dict(env="halfcheetah", frames=8000, variant="tanh_normal"),
+        dict(env="halfcheetah", frames=8000, variant="tanh_normal", num_envs=4),
     ),
     # the paper's PPO (the default since issue 13; one env), against its own
     # first version
@@ -220,6 +221,8 @@ def markdown(result: dict) -> str:
             f"{best['reference_update']:.0f} | {best.get('serial_env', 0):.0f} | "
             f"{best['fast']:.0f} | {case['speedup']:.2f}x |"
         )
+    if "note" in result:
+        lines += ["", result["note"]]
     for name, case in result["cases"].items():
         if "fast_compiled" in case["best_fps"]:
             lines += [
