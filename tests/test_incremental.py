@@ -632,3 +632,20 @@ class TestTwoStacks:
         torch.testing.assert_close(torch.stack(got, 1), expected, rtol=1e-6, atol=1e-9)
         _, refreshed_off = self.stepped(z, done, 10, 300, False)
         assert refreshed < 0.5 * refreshed_off  # the stacks were on
+
+    def test_the_transforms_engine_takes_them(self):
+        """``choose_engine`` (the transform's) steps float64 CPU windows with
+        a stepper that has the stacks: the rewards of an env that turns them
+        on equal those of a stepper without."""
+        from torchrl_maxconddiv.engine import Engine, KernelEngine, choose_engine
+
+        state = Engine.new_state(torch.Size([2]), 18, 100, "cpu")
+        engine = choose_engine(state, 50, 1.0, 1.0)
+        assert isinstance(engine, KernelEngine) and engine.stepper.two_stacks
+        z, done = random_rollout(2, 300, 8, 2, seed=5, p_done=0.0, p_jump=0.0,
+                                 scale=4.0)  # fmt: skip
+        got = torch.stack(
+            [engine.stepper(z[:, t], 10, 1.0, 1.0) for t in range(300)], 1
+        )
+        expected, _ = self.stepped(z, done, 10, 100, False)
+        torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
