@@ -242,9 +242,12 @@ def step(
             running bound on their rounding error exceeds ``rtol`` times their
             value (cancellation when dominant terms leave); ``inf`` disables it
             (for tests). Defaults to ``1e-9``.
-        inplace (bool, optional): update the state's tensors in place (saves
-            copies per step) instead of returning new ones. Defaults to
-            ``False``.
+        inplace (bool, optional): update the state's tensors in place where
+            the backend can (saves copies per step) instead of returning new
+            ones; the torch backend still returns some fields as new tensors,
+            so use the returned state (or copy it into the held tensors, as
+            :class:`~torchrl_maxconddiv.engine.TorchEngine` does). Defaults
+            to ``False``.
         backend (str, optional): ``"torch"`` (tensor ops, any device,
             traceable by :func:`torch.compile`), ``"cpu_kernel"`` (one compiled
             loop, :mod:`torchrl_maxconddiv._cpu_kernel`; float64 CPU states
