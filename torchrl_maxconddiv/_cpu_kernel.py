@@ -196,11 +196,9 @@ def _sqdist(window, queries, nq, lo, hi, x_dim, out):
 
 
 @njit(cache=True, error_model="numpy")
-def _kernel_rows(
-    window, queries, s1, n, x_dim, cx, cy, sq, log_k, log_kl, e_k, e_kl, bits, nq=3
-):
-    """log K, log KL and their exps, ``[3, W]``, of the first ``nq`` (1 to 3)
-    of 3 queries over ages ``< n`` (one query: the one-query sweep).
+def _log_rows(window, queries, s1, n, x_dim, cx, cy, sq, log_k, log_kl, nq):
+    """log K and log KL, ``[3, W]``, of the first ``nq`` (1 to 3) of 3 queries
+    over ages ``< n`` (one query: the one-query sweep).
 
     Ages ``0..n-1`` are the slots ``s1, s1 + 1, ...`` (mod W): one or two ranges.
     """
@@ -213,6 +211,17 @@ def _kernel_rows(
             for j in range(uintp(lo), uintp(hi)):
                 log_k[r, j] = -cx * sq[2 * r, j]
                 log_kl[r, j] = log_k[r, j] - cy * sq[2 * r + 1, j]
+
+
+@njit(cache=True, error_model="numpy")
+def _kernel_rows(
+    window, queries, s1, n, x_dim, cx, cy, sq, log_k, log_kl, e_k, e_kl, bits, nq=3
+):
+    """:func:`_log_rows` and their exps (``e_k``, ``e_kl``)."""
+    _log_rows(window, queries, s1, n, x_dim, cx, cy, sq, log_k, log_kl, nq)
+    width = window.shape[1]
+    for lo, hi in ((s1, min(s1 + n, width)), (0, max(s1 + n - width, 0))):
+        for r in range(uintp(nq) if hi > lo else 0):
             _vexp(log_k[r], e_k[r], bits, lo, hi)
             _vexp(log_kl[r], e_kl[r], bits, lo, hi)
 
@@ -709,21 +718,6 @@ _TS_VALID, _TS_FIRST, _TS_LEN, _TS_PTR, _TS_START, _TS_LENGTH, _TS_ON = range(7)
 #: (``benchmarks/walk_refresh.py``).
 TS_DECAY = 0.99
 TS_ON_ROWS = 12.0
-
-
-@njit(cache=True, error_model="numpy")
-def _log_rows(window, queries, s1, n, x_dim, cx, cy, sq, log_k, log_kl, nq):
-    """log K and log KL of the first ``nq`` queries over ages ``< n`` (the
-    logs of :func:`_kernel_rows`, without their exponentials)."""
-    width = window.shape[1]
-    for lo, hi in ((s1, min(s1 + n, width)), (0, max(s1 + n - width, 0))):
-        if hi <= lo:
-            continue
-        _sqdist(window, queries, 1 if nq == 1 else 3, lo, hi, x_dim, sq)
-        for r in range(uintp(nq)):
-            for j in range(uintp(lo), uintp(hi)):
-                log_k[r, j] = -cx * sq[2 * r, j]
-                log_kl[r, j] = log_k[r, j] - cy * sq[2 * r + 1, j]
 
 
 @njit(cache=True, error_model="numpy")
