@@ -12,6 +12,7 @@ from torchrl_maxconddiv.transforms import (
     MaxCondDivPostProc,
     MaxCondDivTransform,
     RoundTransform,
+    SplitPosition,
 )
 
 __all__ = [
@@ -25,6 +26,7 @@ __all__ = [
     "MaxCondDivPostProc",
     "MaxCondDivTransform",
     "RoundTransform",
+    "SplitPosition",
     "ccsd",
     "joint_csd",
     "log_gaussian_kernel",

@@ -21,8 +21,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
-from torchrl.data import Composite
-from torchrl.envs.transforms import UnaryTransform
+from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
+from torchrl.envs.transforms import Transform, UnaryTransform
 
 from torchrl_maxconddiv._compat import get_entry
 from torchrl_maxconddiv.batched import Carry, trajectory_ccsd
@@ -32,7 +32,12 @@ from torchrl_maxconddiv.functional import ccsd, joint_csd
 from torchrl_maxconddiv.intrinsic import IntrinsicRewardTransform, all_finite
 from torchrl_maxconddiv.window import Split, check_split
 
-__all__ = ["MaxCondDivPostProc", "MaxCondDivTransform", "RoundTransform"]
+__all__ = [
+    "MaxCondDivPostProc",
+    "MaxCondDivTransform",
+    "RoundTransform",
+    "SplitPosition",
+]
 
 _DIVERGENCES = ("conditional", "joint", "kl", "cmmd")
 
@@ -808,3 +813,105 @@ class RoundTransform(UnaryTransform):
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
         return input_spec
+
+
+def _last_dim_slice(spec: TensorSpec, index: slice, key: NestedKey) -> TensorSpec:
+    """``spec`` restricted to ``index`` of its last dimension (a bounded or an
+    unbounded box)."""
+    if isinstance(spec, Bounded):
+        return Bounded(
+            low=spec.space.low[..., index].clone(),
+            high=spec.space.high[..., index].clone(),
+            dtype=spec.dtype,
+            device=spec.device,
+        )
+    if isinstance(spec, Unbounded):
+        width = len(range(spec.shape[-1])[index])
+        return Unbounded(
+            shape=(*spec.shape[:-1], width), dtype=spec.dtype, device=spec.device
+        )
+    raise TypeError(
+        f"SplitPosition: the spec of {key!r} must be a Bounded or Unbounded box, "
+        f"got {type(spec).__name__}."
+    )
+
+
+class SplitPosition(Transform):
+    """Moves the first ``dims`` entries of the observation to a key of their own.
+
+    The MuJoCo envs of :func:`~torchrl_maxconddiv.envs.make_env` keep the
+    root's position in the observation (``obs[0]`` = x for Hopper and
+    HalfCheetah, ``obs[:2]`` = x, y for Ant), which the evaluation grids count;
+    the paper's observations leave it out (gymnasium's default). After this
+    transform ``"observation"`` is the paper's (what the policy and the
+    intrinsic reward read) and ``"position"`` holds the removed entries, so
+    ``torch.cat([td["position"], td["observation"]], -1)`` is the full state
+    again (the evaluation reads it so). Place it after the rounding and before
+    the intrinsic reward.
+
+    Args:
+        dims (int): how many leading entries move (``>= 1``).
+
+    Keyword Args:
+        in_key (NestedKey): the observation. Default ``"observation"``.
+        out_key (NestedKey): where the leading entries go. Default
+            ``"position"``.
+
+    Examples:
+        >>> from torchrl.envs import GymEnv, TransformedEnv
+        >>> env = TransformedEnv(GymEnv("Pendulum-v1"), SplitPosition(1))
+        >>> td = env.reset(seed=0)
+        >>> td["position"].shape, td["observation"].shape
+        (torch.Size([1]), torch.Size([2]))
+    """
+
+    def __init__(
+        self,
+        dims: int,
+        *,
+        in_key: NestedKey = "observation",
+        out_key: NestedKey = "position",
+    ) -> None:
+        if isinstance(dims, bool) or not isinstance(dims, int) or dims < 1:
+            raise ValueError(f"dims must be an integer >= 1, got {dims!r}.")
+        super().__init__(in_keys=[in_key], out_keys=[out_key])
+        self.dims = dims
+
+    def _split(self, tensordict: TensorDictBase) -> TensorDictBase:
+        (in_key,), (out_key,) = self.in_keys, self.out_keys
+        obs = tensordict.get(in_key, None)
+        if obs is None:
+            return tensordict
+        if obs.shape[-1] <= self.dims:
+            raise ValueError(
+                f"SplitPosition: {in_key!r} has {obs.shape[-1]} entries, dims is "
+                f"{self.dims}: nothing would be left."
+            )
+        tensordict.set(out_key, obs[..., : self.dims].clone())
+        tensordict.set(in_key, obs[..., self.dims :].clone())
+        return tensordict
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._split(next_tensordict)
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        return self._split(tensordict_reset)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._split(tensordict)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        (in_key,), (out_key,) = self.in_keys, self.out_keys
+        spec = observation_spec[in_key]
+        if spec.shape[-1] <= self.dims:
+            raise ValueError(
+                f"SplitPosition: {in_key!r} has {spec.shape[-1]} entries, dims is "
+                f"{self.dims}: nothing would be left."
+            )
+        observation_spec[out_key] = _last_dim_slice(
+            spec, slice(None, self.dims), in_key
+        )
+        observation_spec[in_key] = _last_dim_slice(spec, slice(self.dims, None), in_key)
+        return observation_spec

@@ -17,9 +17,11 @@ from torchrl_maxconddiv.envs.factory import (
     EnvFacts,
     env_facts,
     float_transforms,
+    full_state,
     gym_env_args,
     make_env,
     paper_ccsd,
+    position_transforms,
 )
 from torchrl_maxconddiv.envs.maze import (
     GOAL,
@@ -49,8 +51,10 @@ __all__ = [
     "MazeEnv",
     "env_facts",
     "float_transforms",
+    "full_state",
     "gym_env_args",
     "make_env",
     "paper_ccsd",
+    "position_transforms",
     "register_envs",
 ]

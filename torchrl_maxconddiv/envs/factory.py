@@ -19,7 +19,11 @@ from torchrl_maxconddiv.envs.registration import (
     OPEN_GRID_ID,
 )
 from torchrl_maxconddiv.grid import Grid
-from torchrl_maxconddiv.transforms import MaxCondDivTransform, RoundTransform
+from torchrl_maxconddiv.transforms import (
+    MaxCondDivTransform,
+    RoundTransform,
+    SplitPosition,
+)
 
 __all__ = [
     "CONTINUOUS_ENVS",
@@ -30,9 +34,11 @@ __all__ = [
     "EnvFacts",
     "env_facts",
     "float_transforms",
+    "full_state",
     "gym_env_args",
     "make_env",
     "paper_ccsd",
+    "position_transforms",
 ]
 
 
@@ -57,6 +63,9 @@ class EnvFacts:
         layout (str): a grid world's ``MazeEnv`` layout (a key of
             :data:`~torchrl_maxconddiv.envs.maze.LAYOUT_WALLS`: the walls its
             coverage counts the free cells of); ``""`` elsewhere.
+        position_dims (int): how many leading observation entries are the
+            root's position (x; Ant: x, y), which the paper's observations
+            leave out (``make_env(observe_position=False)``); 0: none.
     """
 
     env_id: str
@@ -69,6 +78,7 @@ class EnvFacts:
     grid: Grid | None = None
     task: str = ""
     layout: str = ""
+    position_dims: int = 0
 
 
 _CELLS = Grid((0, 1), (-0.5, -0.5), (19.5, 19.5), (MAZE_SIZE, MAZE_SIZE))
@@ -117,6 +127,7 @@ ENV_FACTS: dict[str, EnvFacts] = {
         has_health=True,
         grid=Grid((0, 6), (-15.0, -5.0), (15.0, 5.0), (20, 15)),
         task="x_displacement",
+        position_dims=1,
     ),
     # grid: obs[0] = root x (qpos[0]), obs[9] = root x velocity (qvel[0]).
     "halfcheetah": EnvFacts(
@@ -127,6 +138,7 @@ ENV_FACTS: dict[str, EnvFacts] = {
         100,
         grid=Grid((0, 9), (-50.0, -5.0), (50.0, 5.0), (20, 15)),
         task="x_displacement",
+        position_dims=1,
     ),
     # grid: obs[0], obs[1] = torso x, y (qpos[0], qpos[1]).
     "ant": EnvFacts(
@@ -138,6 +150,7 @@ ENV_FACTS: dict[str, EnvFacts] = {
         has_health=True,
         grid=Grid((0, 1), (-20.0, -20.0), (20.0, 20.0), (20, 20)),
         task="xy_distance",
+        position_dims=2,
     ),
     # not in the paper: the maze with 20 walls removed (loops), the maze's
     # Table 2 values and evaluation
@@ -236,6 +249,37 @@ def float_transforms(env) -> list[Transform]:
     return []
 
 
+def full_state(tensordict) -> torch.Tensor:
+    """The full state of a (root or ``"next"``) tensordict: its
+    ``"observation"``, with the ``"position"`` that
+    :class:`~torchrl_maxconddiv.SplitPosition` moved out put back in front
+    (the layout the evaluation grids index)."""
+    obs = tensordict.get("observation")
+    position = tensordict.get("position", None)
+    if position is None:
+        return obs
+    return torch.cat([position.to(obs.dtype), obs], dim=-1)
+
+
+def position_transforms(name: str, observe_position: bool) -> list[Transform]:
+    """``[SplitPosition(dims)]`` when ``observe_position`` is false (the root's
+    position leaves ``"observation"`` for ``"position"``), else ``[]``.
+
+    ``ValueError`` for an env with no position in its observation (every env
+    but ``"hopper"``, ``"halfcheetah"`` and ``"ant"``).
+    """
+    if observe_position:
+        return []
+    dims = env_facts(name).position_dims
+    if dims == 0:
+        with_position = [n for n, f in ENV_FACTS.items() if f.position_dims]
+        raise ValueError(
+            f"observe_position=False: {name!r} has no root position in its "
+            f"observation (only {with_position} have one)."
+        )
+    return [SplitPosition(dims)]
+
+
 def make_env(
     name: str,
     *,
@@ -246,6 +290,7 @@ def make_env(
     sigma: float | None = None,
     replace_reward: bool = True,
     terminate_when_unhealthy: bool = False,
+    observe_position: bool = True,
     device: str = "cpu",
     **kwargs: Any,
 ) -> TransformedEnv:
@@ -258,7 +303,10 @@ def make_env(
     2. if ``rounding``: :class:`~torchrl_maxconddiv.RoundTransform` ``(2)``, the
        paper's noise (observations and continuous actions to two decimals;
        discrete actions are left alone);
-    3. if ``maxconddiv``: :class:`~torchrl_maxconddiv.MaxCondDivTransform`
+    3. if not ``observe_position``: :class:`~torchrl_maxconddiv.SplitPosition`,
+       which moves the root's position out of ``"observation"`` into
+       ``"position"`` (the paper's observations);
+    4. if ``maxconddiv``: :class:`~torchrl_maxconddiv.MaxCondDivTransform`
        ``(tau, sigma, replace_reward=replace_reward)``, with the paper's Table 2
        values (:data:`PAPER_CCSD`) unless ``tau`` / ``sigma`` are given.
 
@@ -285,6 +333,12 @@ def make_env(
             when the robot falls (gymnasium's default is ``True``; ours is
             ``False``, see ``docs/envs.md``). The other envs have no health
             condition: ``True`` raises ``ValueError`` there.
+        observe_position: for the MuJoCo envs, keep the root's position (x;
+            Ant: x, y) in ``"observation"``, where the policy and the reward
+            see it (default ``True``, see ``docs/envs.md``); ``False`` moves
+            it to ``"position"`` (gymnasium's and the paper's observations:
+            Hopper 11-d, HalfCheetah 17-d, Ant 27-d). The other envs have no
+            position there: ``False`` raises ``ValueError``.
         device: the env's device. Default ``"cpu"``.
         **kwargs: passed to ``GymEnv`` (its own options, e.g.
             ``categorical_action_encoding``, and gymnasium ``make`` kwargs, e.g.
@@ -312,6 +366,7 @@ def make_env(
     if rounding:
         action_keys = [] if info.discrete else ["action"]
         transforms.append(RoundTransform(2, action_keys=action_keys))
+    transforms += position_transforms(name, observe_position)
     if maxconddiv:
         paper_sigma, paper_tau = paper_ccsd(name)
         transforms.append(

@@ -196,6 +196,12 @@ def collect(
         env, method, frames=frames, seed=seed, **dict(options or {})
     )
     config.check()
+    if not config.observe_position:
+        raise ConfigError(
+            "observe_position",
+            "false: a dataset keeps the full observation (its task reward and "
+            "grid read the position).",
+        )
     work = work_folder(out)
     stage = work / "dataset"
     if (stage / "metadata.json").is_file():  # killed between assembly and rename

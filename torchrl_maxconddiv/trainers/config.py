@@ -218,6 +218,11 @@ class RunConfig:
     #: The paper's observation noise: states (and continuous actions) rounded to
     #: two decimals, before the intrinsic reward sees them.
     rounding: bool = True
+    #: MuJoCo envs: the policy and the intrinsic reward see the root's position
+    #: (x; Ant: x, y), as ``make_env`` builds them; ``False``: the paper's
+    #: observations without it (:class:`~torchrl_maxconddiv.SplitPosition`; the
+    #: evaluation still counts cells of the full state).
+    observe_position: bool = True
     #: A checkpoint at the first batch boundary after every multiple of this
     #: many frames (and one at the end of training).
     checkpoint_every: int = 5_000
@@ -332,6 +337,19 @@ def check_config(config: RunConfig) -> None:
     check_choice("reward_norm", config.reward_norm, ("none", "std"))
     check_bool("terminal_as_truncation", config.terminal_as_truncation)
     check_bool("rounding", config.rounding)
+    check_bool("observe_position", config.observe_position)
+    if not config.observe_position and not env_facts(config.env).position_dims:
+        raise ConfigError(
+            "observe_position",
+            f"false needs an env with a root position in its observation "
+            f"(hopper, halfcheetah, ant), got env={config.env!r}.",
+        )
+    if not config.observe_position and config.method in ("msee", "maxrenyi"):
+        raise ConfigError(
+            "observe_position",
+            f"false: {config.method}'s density counts the evaluation grid's "
+            "cells, which need the root position it would no longer see.",
+        )
     check_int("checkpoint_every", config.checkpoint_every, 1)
     check_int("eval_steps", config.eval_steps, 1)
     check_int("checkpoint_eval_steps", config.checkpoint_eval_steps, 0)

@@ -24,7 +24,11 @@ from torchrl_maxconddiv.trainers.plots import (
     plot_states,
 )
 from torchrl_maxconddiv.trainers.run_folder import EVAL_STATES, RunFolder, save_episodes
-from torchrl_maxconddiv.trainers.train_env import make_eval_env, random_policy
+from torchrl_maxconddiv.trainers.train_env import (
+    eval_state_key,
+    make_eval_env,
+    random_policy,
+)
 
 __all__ = [
     "EVAL_SEED_OFFSET",
@@ -64,7 +68,9 @@ def evaluate_policy(
             torch.no_grad(),
             set_exploration_type(_EXPLORATION[config.eval_exploration]),
         ):
-            episodes = rollout_episodes(env, steps, policy, seed=seed)
+            episodes = rollout_episodes(
+                env, steps, policy, seed=seed, key=eval_state_key(config)
+            )
     finally:
         env.close()
     return evaluate_episodes(config.env, episodes), episodes

@@ -18,6 +18,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.record.loggers.csv import CSVLogger
 
+from torchrl_maxconddiv.envs import full_state
 from torchrl_maxconddiv.evaluation import EVAL_GRIDS, cell_indices
 from torchrl_maxconddiv.trainers.config import RunConfig
 from torchrl_maxconddiv.trainers.run_folder import RunFolder
@@ -161,8 +162,8 @@ class TrainStats:
         if self._start_frames is None:
             self._start_frames = frames - batch.numel()
         nxt = batch["next"]
-        self.visited[self._cells(batch["observation"])] = True
-        self.visited[self._cells(nxt["observation"])] = True
+        self.visited[self._cells(full_state(batch))] = True
+        self.visited[self._cells(full_state(nxt))] = True
         metrics = {
             "train/intrinsic_reward": nxt["intrinsic_reward"].mean().item(),
             "train/extrinsic_reward": nxt["extrinsic_reward"].float().mean().item(),

@@ -6,7 +6,7 @@ The training env (:func:`make_train_env`) is one batched env::
     TransformedEnv(
         ResumableVectorEnv(name, num_envs)  # make_env's gymnasium envs, or
         | SerialEnv | ParallelEnv(num_envs, ResumableEnv(name)),  # its GymEnvs
-        Compose([DoubleToFloat], RoundTransform(2),
+        Compose([DoubleToFloat], RoundTransform(2), [SplitPosition],
                 <the intrinsic reward, replace_reward=True>,
                 RewardSum, StepCounter, ObservationNorm, [CatFrames]),
     )
@@ -29,6 +29,7 @@ import torch
 from torchrl.data import Bounded, OneHot
 from torchrl.envs import (
     CatFrames,
+    CatTensors,
     Compose,
     EnvBase,
     GymEnv,
@@ -44,7 +45,13 @@ from torchrl.envs.transforms.rnd import RunningMeanStd
 from torchrl.envs.utils import RandomPolicy
 
 from torchrl_maxconddiv._compat import gym_env_of, gym_env_state, load_gym_env_state
-from torchrl_maxconddiv.envs import env_facts, float_transforms, gym_env_args, make_env
+from torchrl_maxconddiv.envs import (
+    env_facts,
+    float_transforms,
+    gym_env_args,
+    make_env,
+    position_transforms,
+)
 from torchrl_maxconddiv.trainers.config import RunConfig
 from torchrl_maxconddiv.trainers.obs_scaling import ScaleObservation
 from torchrl_maxconddiv.trainers.rewards import make_reward
@@ -53,6 +60,7 @@ from torchrl_maxconddiv.transforms import RoundTransform
 
 __all__ = [
     "ResumableEnv",
+    "eval_state_key",
     "frame_stack",
     "make_eval_env",
     "make_probe_env",
@@ -151,9 +159,14 @@ def _observation_norm(probe: EnvBase) -> ObservationNorm | None:
 
 def make_probe_env(config: RunConfig) -> TransformedEnv:
     """One unseeded sub-env of the run's env with ``make_env``'s float
-    conversion, to read the specs the run's transforms see."""
+    conversion (and position split), to read the specs the run's transforms
+    see."""
     env = ResumableEnv(config.env)
-    return TransformedEnv(env, Compose(*float_transforms(env)))
+    transforms = [
+        *float_transforms(env),
+        *position_transforms(config.env, config.observe_position),
+    ]
+    return TransformedEnv(env, Compose(*transforms))
 
 
 def make_train_env(
@@ -190,6 +203,7 @@ def make_train_env(
     if config.rounding:
         discrete = env_facts(config.env).discrete
         transforms.append(RoundTransform(2, action_keys=[] if discrete else None))
+    transforms += position_transforms(config.env, config.observe_position)
     if getattr(config, "reward_obs", "raw") == "scaled":
         # the window divergence reads the PPO's scaled observations; the
         # policy's ObservationScaler shares (and updates) these statistics
@@ -220,17 +234,40 @@ def make_train_env(
 
 def make_eval_env(config: RunConfig, seed: int) -> TransformedEnv:
     """One env for evaluation: ``make_env(name, maxconddiv=False)`` (+ the norm,
-    + the frame stack).
+    + the frame stack, + the full state as ``"state"`` when the position is
+    split off: :func:`eval_state_key`).
 
     The evaluation counts states only: it needs no intrinsic reward.
     """
-    base = make_env(config.env, seed=None, rounding=config.rounding, maxconddiv=False)
+    base = make_env(
+        config.env,
+        seed=None,
+        rounding=config.rounding,
+        maxconddiv=False,
+        observe_position=config.observe_position,
+    )
     norm = _observation_norm(base)
     stack = frame_stack(config, "observation" if norm is None else norm.out_keys[0])
     transforms = [t for t in (norm, stack) if t is not None]
+    if eval_state_key(config) != "observation":  # the full state, counted
+        transforms.append(
+            CatTensors(
+                ["position", "observation"],
+                eval_state_key(config),
+                del_keys=False,
+                sort=False,
+            )
+        )
     env = TransformedEnv(base, Compose(*transforms), auto_unwrap=True)
     env.set_seed(seed)
     return env
+
+
+def eval_state_key(config: RunConfig) -> str:
+    """The key of the states the evaluation counts: ``"observation"``, or
+    ``"state"`` (position and observation) when ``config.observe_position``
+    is false."""
+    return "observation" if config.observe_position else "state"
 
 
 def frame_stack(config: RunConfig, in_key: str) -> CatFrames | None:
