@@ -649,3 +649,26 @@ class TestTwoStacks:
         )
         expected, _ = self.stepped(z, done, 10, 100, False)
         torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    log_m=st.lists(st.floats(-700.0, 6.0), min_size=3, max_size=3),
+    scales=st.lists(st.floats(-2000.0, 0.0), min_size=3, max_size=3),
+)
+def test_reward_term_is_the_log_ratio(log_m, scales):
+    """The divergence's log-domain term, log(B / (A1 A2)) of mantissas times
+    exp(scales), against the plain formula in float64 logs (its one-log
+    ratio and its three-log fallback, where the ratio leaves the floats)."""
+    from torchrl_maxconddiv import _cpu_kernel as kernel
+
+    ms = np.exp(np.array(log_m, dtype=np.float64)).reshape(3, 1)
+    sc = np.array(scales, dtype=np.float64).reshape(3, 1)
+    tiny = np.finfo(np.float64).tiny
+    m = np.maximum(ms[:, 0], tiny)
+    expected = (
+        np.log(m[0]) - np.log(m[1]) - np.log(m[2]) + (sc[0, 0] - sc[1, 0] - sc[2, 0])
+    )
+    got = kernel._term(ms, sc, 0, 1, 2, 0)
+    assert np.isfinite(got)
+    np.testing.assert_allclose(got, expected, rtol=1e-13, atol=1e-12)

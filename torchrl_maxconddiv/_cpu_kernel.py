@@ -46,6 +46,7 @@ _LINEAR_TINY = math.exp(LINEAR_MIN)
 PLAIN_EXP_MIN = LINEAR_MIN - 60.0
 _EPS = float(np.finfo(np.float64).eps)
 _TINY = float(np.finfo(np.float64).tiny)
+_HUGE = float(np.finfo(np.float64).max)
 # an empty sum's log scale, as the torch step (incremental._floor(torch.float64))
 FLOOR = float(np.finfo(np.float64).min) / 64
 
@@ -420,13 +421,17 @@ def _max_range(values, lo, hi, top):
 
 @njit(cache=True, error_model="numpy")
 def _term(ms, sc, b, a1, a2, j):
-    """log(B / (A1 A2)) of row ``j``'s sums (any scales)."""
-    return (
-        math.log(max(ms[b, j], _TINY))
-        - math.log(max(ms[a1, j], _TINY))
-        - math.log(max(ms[a2, j], _TINY))
-        + (sc[b, j] - sc[a1, j] - sc[a2, j])
-    )
+    """log(B / (A1 A2)) of row ``j``'s sums (any scales).
+
+    One log of the mantissas' ratio: ``a2`` is the row's own half, whose
+    A >= 1 (the row's own kernel value), so dividing by it cannot overflow;
+    three logs where the ratio still leaves the normal floats."""
+    m_b, m_1, m_2 = max(ms[b, j], _TINY), max(ms[a1, j], _TINY), max(ms[a2, j], _TINY)
+    shift = sc[b, j] - sc[a1, j] - sc[a2, j]
+    ratio = (m_b / m_1) / m_2
+    if _TINY <= ratio <= _HUGE:
+        return math.log(ratio) + shift
+    return math.log(m_b) - math.log(m_1) - math.log(m_2) + shift
 
 
 @njit(cache=True, error_model="numpy")
