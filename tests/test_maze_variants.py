@@ -80,6 +80,15 @@ class TestMazeLoops:
         assert len(maze_edges) == len(maze_cells) - 1  # the control: a tree
         assert len(cells) == len(maze_cells) + MAZE_LOOPS_REMOVED == 221
 
+    def test_distances_of_the_docs(self):
+        """docs/envs.md: the goal 42 steps away (138 in the maze), no free
+        cell farther."""
+        from tests.test_envs import bfs_distances
+
+        dist = bfs_distances(MAZE_LOOPS_WALLS)
+        assert dist[(19, 19)] == 42
+        assert max(dist.values()) == 42
+
     def test_removed_walls(self):
         removed = np.argwhere(MAZE_WALLS & ~MAZE_LOOPS_WALLS)
         assert len(removed) == MAZE_LOOPS_REMOVED == 20
