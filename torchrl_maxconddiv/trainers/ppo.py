@@ -502,12 +502,10 @@ def _tensor_networks(config: PPOConfig, policy, value):
     of a ``[B, obs]`` tensor, through the modules (and parameters) of
     :func:`make_ppo_modules`' ``policy`` and ``value``, without tensordicts."""
     params_of = _tensor_actor(config, policy)
-    head = policy.module[-1]  # the probabilistic module: class and kwargs
-    dist_class, dist_kwargs = head.distribution_class, dict(head.distribution_kwargs)
+    make_dist = _dist_maker(policy)
 
     def dist_of(obs):
-        params = params_of(obs)
-        return dist_class(loc=params["loc"], scale=params["scale"], **dist_kwargs)
+        return make_dist(params_of(obs))
 
     if config.variant == "paper":
         scaler = policy.module[0].module[0].module
@@ -518,6 +516,19 @@ def _tensor_networks(config: PPOConfig, policy, value):
 
         return dist_of, value_of
     return dist_of, value.module
+
+
+def _dist_maker(policy: ProbabilisticActor):
+    """``make(params) -> distribution``: the actor's distribution (the class
+    and keyword arguments of its probabilistic module) of the ``"loc"`` and
+    ``"scale"`` tensors in ``params``."""
+    head = policy.module[-1]
+    dist_class, dist_kwargs = head.distribution_class, dict(head.distribution_kwargs)
+
+    def make(params):
+        return dist_class(loc=params["loc"], scale=params["scale"], **dist_kwargs)
+
+    return make
 
 
 def _tensor_actor(config: PPOConfig, policy):
@@ -566,7 +577,7 @@ class TensorActor(TensorDictModuleBase):
             raise ValueError(f"expected one observation key, got {self.in_keys}.")
         head = policy.module[-1]
         self._params_of = _tensor_actor(config, policy)
-        self._dist = (head.distribution_class, dict(head.distribution_kwargs))
+        self._make_dist = _dist_maker(policy)
         self._action_key = head.out_keys[0]
         self._log_prob_key = policy.log_prob_keys[0]
 
@@ -574,8 +585,7 @@ class TensorActor(TensorDictModuleBase):
         if interaction_type() is not InteractionType.RANDOM:
             return self.policy(tensordict)
         outputs = self._params_of(tensordict.get(self.in_keys[0]))
-        dist_class, dist_kwargs = self._dist
-        dist = dist_class(loc=outputs["loc"], scale=outputs["scale"], **dist_kwargs)
+        dist = self._make_dist(outputs)
         action, log_prob = sample_and_log_prob(
             dist, torch.Size(), reparameterize=dist.has_rsample
         )
