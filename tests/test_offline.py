@@ -24,6 +24,7 @@ from torchrl_maxconddiv.offline import (
     write_dataset,
 )
 from torchrl_maxconddiv.offline.dataset import KEYS
+from torchrl_maxconddiv.offline.online import OnlineConfig, run_online
 from torchrl_maxconddiv.trainers import ConfigError, default_config, train
 
 # MountainCar truncates at 500 steps: 700 frames on one env hold a whole
@@ -356,3 +357,55 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "argument --algo" in err[0]
     assert KEYS[0] == "observation"
+
+
+class TestOnlineResume:
+    @staticmethod
+    def _config(env):
+        return OnlineConfig(
+            env=env,
+            frames=300,
+            init_random_frames=100,
+            frames_per_batch=50,
+            batch_size=16,
+            hidden=(16,),
+            eval_episodes=1,
+            eval_every=150,
+            checkpoint_every=50,
+            eps_decay_frames=200,
+        )
+
+    @pytest.mark.parametrize("env", ["mountaincar", "hopper"])
+    def test_interrupted_run_continues_bit_for_bit(self, tmp_path, env):
+        """DQN (MountainCar) and SAC (Hopper): killed after 3 batches of 6,
+        then run again, the same policy, scores and step counts as the
+        uninterrupted run."""
+        config = self._config(env)
+        whole = run_online(config, tmp_path / "whole")
+        part = tmp_path / "part"
+        assert run_online(config, part, stop_after_batches=3) is None
+        checkpoint = torch.load(part / "checkpoint.pt", weights_only=False)
+        assert checkpoint["frames"] == 150 and checkpoint["updates"] == 50
+        resumed = run_online(config, part)
+        assert not (part / "checkpoint.pt").exists()
+        for key in ("score", "best_score", "gradient_steps", "frames", "evaluations"):
+            assert resumed[key] == whole[key], key
+        a = torch.load(tmp_path / "whole" / "policy.pt", weights_only=False)["policy"]
+        b = torch.load(part / "policy.pt", weights_only=False)["policy"]
+        assert a.keys() == b.keys()
+        for key in a.keys():
+            assert torch.equal(a[key], b[key]), key
+
+    def test_other_options_refused(self, tmp_path):
+        config = self._config("mountaincar")
+        assert run_online(config, tmp_path / "run", stop_after_batches=1) is None
+        other = OnlineConfig(**{**config.__dict__, "lr": 1e-3})
+        with pytest.raises(FileExistsError, match="other options"):
+            run_online(other, tmp_path / "run")
+
+    def test_damaged_checkpoint_is_named(self, tmp_path):
+        config = self._config("mountaincar")
+        assert run_online(config, tmp_path / "run", stop_after_batches=1) is None
+        (tmp_path / "run" / "checkpoint.pt").write_bytes(b"not a checkpoint")
+        with pytest.raises(RuntimeError, match="checkpoint.pt does not load"):
+            run_online(config, tmp_path / "run")

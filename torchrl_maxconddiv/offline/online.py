@@ -11,11 +11,18 @@ ones, and scores it as the offline runs are scored
 (:func:`~torchrl_maxconddiv.offline.run.evaluate_return`), the random
 policy too. ``metrics.json``: ``score`` (the final policy), ``best_score``,
 ``random_score``, and the budget (``frames``, ``gradient_steps``).
-Not resumable: an interrupted run starts again.
+
+Resumable: every ``checkpoint_every`` env steps (at a batch boundary) the run
+writes ``checkpoint.pt`` atomically (the networks, the optimiser, the
+epsilon schedule, the replay buffer, the collector's counters and carried
+tensordict, the gymnasium env's exact state and the global RNGs); called
+again on the same folder with the same options, it continues from there, bit
+for bit as the uninterrupted run.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import os
@@ -33,6 +40,14 @@ from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import EGreedyModule, ProbabilisticActor, QValueActor, TanhNormal
 from torchrl.objectives import DQNLoss, SACLoss, SoftUpdate
 
+from torchrl_maxconddiv._compat import (
+    collector_carrier,
+    gym_env_of,
+    gym_env_state,
+    load_gym_env_state,
+    load_traj_pool,
+    set_collector_carrier,
+)
 from torchrl_maxconddiv.envs import env_facts, make_env
 from torchrl_maxconddiv.offline.dataset import task_reward
 from torchrl_maxconddiv.offline.learners import Normalize, make_mlp, make_qvalue
@@ -45,6 +60,7 @@ from torchrl_maxconddiv.trainers.config import (
     check_positive,
 )
 from torchrl_maxconddiv.trainers.evaluate import EVAL_SEED_OFFSET
+from torchrl_maxconddiv.trainers.resume import load_rng_state, rng_state
 from torchrl_maxconddiv.trainers.run_folder import atomic_torch_save, write_json
 
 __all__ = ["OnlineConfig", "default_online_algo", "run_online"]
@@ -87,6 +103,9 @@ class OnlineConfig:
     rounding: bool = True
     seed: int = 0
     threads: int = 1
+    #: Env steps between two checkpoints (``checkpoint.pt``, at the first
+    #: batch boundary after each multiple; the run resumes from the last).
+    checkpoint_every: int = 10_000
 
     @property
     def resolved_algo(self) -> str:
@@ -121,6 +140,11 @@ class OnlineConfig:
             check_int("eval_every", self.eval_every, 1)
         check_int("seed", self.seed, 0)
         check_int("threads", self.threads, 1)
+        check_int("checkpoint_every", self.checkpoint_every, 1)
+
+
+#: The checkpoint of an unfinished run, in its folder.
+CHECKPOINT = "checkpoint.pt"
 
 
 def _norm(env) -> Normalize:
@@ -177,26 +201,60 @@ def run_online(
     out: str | os.PathLike,
     *,
     progress: Callable[[str], None] | None = None,
-) -> dict[str, Any]:
+    stop_after_batches: int | None = None,
+) -> dict[str, Any] | None:
     """Trains the online reference agent into ``out``; returns ``metrics.json``.
 
-    A finished run in ``out`` is read back; an unfinished one starts again.
+    A finished run in ``out`` is read back; an unfinished one resumes from
+    its ``checkpoint.pt`` (see the module docstring), or starts again if it
+    has none. ``stop_after_batches`` stops after that many batches of this
+    call, as if killed (for tests), and returns ``None``.
+
+    Raises:
+        ConfigError: a bad option (naming it).
+        FileExistsError: ``out`` holds a run with other options.
+        RuntimeError: its checkpoint does not load (the message names it).
     """
     config.check()
     out = Path(out)
     if (out / "metrics.json").is_file():
         return json.loads((out / "metrics.json").read_text())
+    saved = out / "config.json"
+    if saved.is_file() and json.loads(saved.read_text()) != _json_config(config):
+        raise FileExistsError(
+            f"{out} holds an online run with other options: remove it, or run "
+            "with the same options to resume it."
+        )
     out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "config.json", dataclasses.asdict(config))
+    write_json(saved, dataclasses.asdict(config))
     threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)
     try:
-        return _train(config, out, progress)
+        return _train(config, out, progress, stop_after_batches)
     finally:
         torch.set_num_threads(threads)
 
 
-def _train(config: OnlineConfig, out: Path, progress) -> dict[str, Any]:
+def _json_config(config: OnlineConfig) -> dict[str, Any]:
+    """The options as ``config.json`` reads back (tuples as lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def _load_checkpoint(path: Path) -> dict[str, Any] | None:
+    if not path.is_file():
+        return None
+    try:
+        return torch.load(path, weights_only=False)
+    except Exception as exc:  # a damaged file: say which, never guess
+        raise RuntimeError(
+            f"the checkpoint {path} does not load ({type(exc).__name__}: {exc}); "
+            "remove it to start the run again."
+        ) from None
+
+
+def _train(
+    config: OnlineConfig, out: Path, progress, stop_after_batches: int | None
+) -> dict[str, Any] | None:
     torch.manual_seed(config.seed)
     env = make_env(
         config.env, seed=config.seed, rounding=config.rounding, maxconddiv=False
@@ -231,7 +289,24 @@ def _train(config: OnlineConfig, out: Path, progress) -> dict[str, Any]:
         )
         return sum(returns) / len(returns)
 
-    frames, updates, evaluations = 0, 0, []
+    frames, updates, evaluations, seconds_before = 0, 0, [], 0.0
+    state = _load_checkpoint(out / CHECKPOINT)
+    if state is not None:
+        frames, updates = state["frames"], state["updates"]
+        evaluations, seconds_before = state["evaluations"], state["train_seconds"]
+        loss.load_state_dict(state["loss"])
+        optimizer.load_state_dict(state["optimizer"])
+        if egreedy is not None:
+            egreedy.load_state_dict(state["egreedy"])
+        buffer.load_state_dict(state["buffer"])
+        collector.load_state_dict(state["collector"])
+        load_gym_env_state(gym_env_of(env.base_env), state["gym"])
+        set_collector_carrier(collector, state["carrier"].clone())
+        load_traj_pool(collector, state["collector"])
+        load_rng_state(state["rng"])
+        if progress is not None:
+            progress(f"online {config.resolved_algo}: resumed at {frames} frames")
+    batches = 0
     start = time.perf_counter()
     for batch in collector:
         frames += batch.numel()
@@ -262,8 +337,29 @@ def _train(config: OnlineConfig, out: Path, progress) -> dict[str, Any]:
             evaluations.append({"frames": frames, "score": score})
             if progress is not None:
                 progress(f"online {config.resolved_algo} {frames} frames: {score:.4g}")
+        batches += 1
+        step = config.checkpoint_every
+        if frames // step > (frames - batch.numel()) // step and frames < config.frames:
+            checkpoint = {
+                "frames": frames,
+                "updates": updates,
+                "evaluations": evaluations,
+                "train_seconds": seconds_before + time.perf_counter() - start,
+                "loss": loss.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "egreedy": None if egreedy is None else egreedy.state_dict(),
+                "buffer": buffer.state_dict(),
+                "collector": copy.deepcopy(collector.state_dict()),
+                "carrier": collector_carrier(collector).clone(),
+                "gym": gym_env_state(gym_env_of(env.base_env)),
+                "rng": rng_state(),
+            }
+            atomic_torch_save(checkpoint, out / CHECKPOINT)
+        if stop_after_batches is not None and batches >= stop_after_batches:
+            collector.shutdown()
+            return None
     collector.shutdown()
-    seconds = time.perf_counter() - start
+    seconds = seconds_before + time.perf_counter() - start
     random_returns = evaluate_return(
         config.env,
         None,
@@ -289,4 +385,5 @@ def _train(config: OnlineConfig, out: Path, progress) -> dict[str, Any]:
     }
     atomic_torch_save({"policy": eval_policy.state_dict()}, out / "policy.pt")
     write_json(out / "metrics.json", metrics)
+    (out / CHECKPOINT).unlink(missing_ok=True)
     return metrics
