@@ -430,3 +430,41 @@ def test_a_scaled_reward_run_resumes_exactly(tmp_path):
     train(config, tmp_path / "whole")
     run_killed_and_resumed(config, tmp_path / "resumed", kill_after=2)
     assert_same_runs(tmp_path / "whole", tmp_path / "resumed", ("policy", "value"))
+
+
+# ------------------------------------------------------- frame stack (history)
+def test_frame_stack_feeds_the_actor_and_critic_the_history():
+    k = 3
+    config, batch, algorithm = _batch_and_algorithm(frame_stack=k)
+    env = make_train_env(config)
+    dim = env.observation_spec["observation"].shape[-1]
+    assert algorithm.policy.in_keys == ["observation_stack"]
+    assert env.observation_spec["observation_stack"].shape[-1] == k * dim
+    stack = batch["observation_stack"][0]  # env 0: [T, k * dim]
+    obs = batch["observation"][0]
+    # newest last; the older frames are the previous steps' observations
+    torch.testing.assert_close(stack[..., -dim:], obs)
+    torch.testing.assert_close(stack[1:, -2 * dim : -dim], obs[:-1])
+    torch.testing.assert_close(stack[2:, :dim], obs[:-2])
+    # the first step repeats the reset observation
+    torch.testing.assert_close(stack[0], obs[0].repeat(k))
+    first = algorithm.state["policy"].module[0].module[1].module[0].weight
+    assert first.shape[-1] == k * dim
+
+
+def test_frame_stack_resume_is_identical(tmp_path):
+    from tests.test_trainers import assert_same_runs, run_killed_and_resumed, tiny_ppo
+    from torchrl_maxconddiv.trainers import train
+
+    config = tiny_ppo(variant="paper", frame_stack=2)
+    train(config, tmp_path / "whole")
+    run_killed_and_resumed(config, tmp_path / "resumed", kill_after=2)
+    assert_same_runs(tmp_path / "whole", tmp_path / "resumed", ("policy",))
+
+
+@pytest.mark.parametrize(
+    "options", [dict(frame_stack=0), dict(frame_stack=2, reward_obs="scaled")]
+)
+def test_bad_frame_stack_names_its_field(options):
+    with pytest.raises(ValueError, match="^frame_stack:"):
+        check_ppo_config(_config(**options))

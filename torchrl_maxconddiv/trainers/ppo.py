@@ -173,6 +173,12 @@ class PPOConfig(RunConfig):
     #: ``"scaled"`` (the networks' scaled ones, with the same statistics; the
     #: paper does not say which). The other rewards see the raw ones.
     reward_obs: Literal["raw", "scaled"] = "raw"
+    #: The actor and the critic read the last ``frame_stack`` observations,
+    #: concatenated oldest first (TorchRL's :class:`~torchrl.envs.CatFrames`
+    #: as ``"observation_stack"``, in the training and the evaluation env; an
+    #: episode's first step repeats its reset observation): a history the
+    #: window reward depends on. 1 (the paper's): the current observation.
+    frame_stack: int = 1
     #: Hidden width (Table 3 ``hidden_dim``).
     hidden: int = 256
     #: Linear layers per network (Table 3 ``layer_num``), tanh between them.
@@ -245,6 +251,13 @@ def check_ppo_config(config: PPOConfig) -> None:
                 f"'scaled' applies to {', '.join(SCALED_REWARD_METHODS)}, not "
                 f"{config.method!r}.",
             )
+    check_int("frame_stack", config.frame_stack, 1)
+    if config.frame_stack > 1 and config.reward_obs == "scaled":
+        raise ConfigError(
+            "frame_stack",
+            "> 1 needs reward_obs='raw': the scaled reward shares the networks' "
+            "statistics of one observation.",
+        )
     check_int("hidden", config.hidden, 1)
     check_int("num_layers", config.num_layers, 1)
     check_choice("update_path", config.update_path, ("fast", "reference"))

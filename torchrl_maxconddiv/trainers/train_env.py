@@ -182,7 +182,7 @@ def make_train_env(
     and ``StepCounter`` its length (``step_count``). Bounded observations (maze,
     MountainCar) are also given in ``[-1, 1]`` as ``"observation_norm"``, which
     the networks read; ``"observation"`` stays as the env gives it. With a
-    DQN's ``frame_stack`` > 1, :func:`frame_stack` adds the last observations
+    ``frame_stack`` > 1 (DQN, PPO), :func:`frame_stack` adds the last observations
     the networks read as ``"observation_stack"``. The reward
     transform is left in training mode (TorchRL puts a transform in eval mode
     when it is attached; ``RNDTransform`` only updates its statistics in
@@ -271,7 +271,7 @@ def eval_state_key(config: RunConfig) -> str:
 
 
 def frame_stack(config: RunConfig, in_key: str) -> CatFrames | None:
-    """``CatFrames`` of the last ``config.frame_stack`` (a DQN option) values of
+    """``CatFrames`` of the last ``config.frame_stack`` (a DQN and PPO option) values of
     ``in_key`` as ``"observation_stack"``, oldest first (a reset fills the
     stack with the reset observation); ``None`` for 1 or no such option. Its
     buffer is part of the env's ``state_dict``, which checkpoints keep."""
