@@ -23,7 +23,7 @@ from tensordict import TensorDict
 from torchrl.envs import SerialEnv, TransformedEnv
 
 from torchrl_maxconddiv import MaxCondDivTransform, ccsd, joint_csd
-from torchrl_maxconddiv.engine import ExactEngine, KernelEngine
+from torchrl_maxconddiv.engine import ExactEngine, KernelEngine, Windows
 from torchrl_maxconddiv.experiments import thought_experiment as te
 from torchrl_maxconddiv.window import SPLITS, split_bounds, window_divergence
 
@@ -238,8 +238,12 @@ class TestTransformSplits:
         assert clone.split == split and "split='" + split + "'" in repr(clone)
         s, a, s_next = torch.randn(3, 3), torch.rand(3, 2), torch.randn(3, 3)
         done = torch.zeros(3, 1, dtype=torch.bool)
-        rewards = [
-            t._windows.prepare(torch.Size([3]), 8, "cpu").step(s, a, s_next, done, None)
+        rewards = [  # (the kernel's engine gives numpy, the exact one torch)
+            torch.as_tensor(
+                t._windows.prepare(torch.Size([3]), 8, "cpu").step(
+                    s, a, s_next, done, None
+                )
+            )
             for t in (original, clone, loaded)
         ]
         assert rewards[0].abs().min() > 1e-3
@@ -265,8 +269,11 @@ class TestTransformSplits:
         assert engines == {
             "halves": ("incremental", KernelEngine),
             "overlap": ("exact", ExactEngine),
-            "newest": ("exact", ExactEngine),
+            "newest": ("incremental", KernelEngine),  # the CPU kernel's O(tau d)
         }
+        exact = MaxCondDivTransform(TAU, SIGMA, split="newest", method="exact")
+        rollout(exact, steps=3)
+        assert type(exact._windows.engine) is ExactEngine
 
     # ---------------------------------------------------------------- errors
     @pytest.mark.parametrize("bad", ["thirds", "last", None])
@@ -275,10 +282,28 @@ class TestTransformSplits:
         with pytest.raises(ValueError, match=match):
             MaxCondDivTransform(TAU, split=bad)
 
-    @pytest.mark.parametrize("split", NEW_SPLITS)
-    def test_incremental_method_needs_halves(self, split):
+    def test_incremental_method_refuses_overlap(self):
         with pytest.raises(ValueError, match="method='incremental'.*method='exact'"):
-            MaxCondDivTransform(TAU, split=split, method="incremental")
+            MaxCondDivTransform(TAU, split="overlap", method="incremental")
+
+    def test_newest_incremental_off_the_kernel_names_the_way_out(self):
+        windows = Windows(TAU, SIGMA, SIGMA, split="newest", compile=True)
+        with pytest.raises(ValueError, match="CPU kernel only.*method='exact'"):
+            windows.prepare(torch.Size([2]), 5, "cpu")
+
+    def test_newest_incremental_equals_exact(self):
+        # both engines on the same rollouts with partial resets, to rounding
+        fast = rollout(MaxCondDivTransform(TAU, SIGMA, split="newest"), steps=40)
+        exact = rollout(
+            MaxCondDivTransform(TAU, SIGMA, split="newest", method="exact"), steps=40
+        )
+        torch.testing.assert_close(
+            fast["next", "intrinsic_reward"],
+            exact["next", "intrinsic_reward"],
+            rtol=1e-6,
+            atol=1e-7,
+        )
+        assert fast["next", "intrinsic_reward"].abs().max() > 1e-3
 
     @pytest.mark.parametrize("split", NEW_SPLITS)
     def test_kl_needs_halves(self, split):

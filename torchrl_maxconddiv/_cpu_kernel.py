@@ -459,10 +459,12 @@ def _scratch(dim, width):
 
 
 @njit(cache=True, error_model="numpy")
-def _push(state, n, z, x_dim, cx, cy, zc):
+def _push(state, n, z, x_dim, cx, cy, zc, newest=False):
     """Where the new transition of env ``n`` goes (phase 1): the ring's
     geometry after the step, the anchored transition ``zc`` and its norms,
-    and the error bound of one kernel term."""
+    and the error bound of one kernel term. The former part of ``L``
+    transitions is the oldest ``L // 2`` (halves) or, with ``newest``, the
+    oldest ``L - 1`` (the current part is the newest transition alone)."""
     window, anchor, sqnorm, start, length = (
         state[0],
         state[1],
@@ -476,9 +478,12 @@ def _push(state, n, z, x_dim, cx, cy, zc):
     full = L == width
     L1 = L - 1 if full else L  # held once o has left
     s1 = (s + 1) % width if full else s
-    nf = L // 2 - (1 if full else 0)  # former count once o has left
+    if newest:
+        nf = max(L - 1, 0) - (1 if full else 0)  # former count once o has left
+    else:
+        nf = L // 2 - (1 if full else 0)
     L2 = L1 + 1
-    nf2 = L2 // 2
+    nf2 = L2 - 1 if newest else L2 // 2
     move = nf2 > nf  # m, the oldest of the current half, joins the former
     if L1 == 0:
         anchor[n, :] = z[n, :]
@@ -537,6 +542,25 @@ def _slide_sums(ms, sc, er, s1, L1, full, move, log_k, log_kl, e_k, e_kl, eps_t,
             _update(ms, sc, er, 2, j, full, lklo, eklo, move, lklm, eklm, eps_t)
         if cross and sc[3, j] != 0.0:
             _update(ms, sc, er, 3, j, move, lklm, eklm, True, lklp, eklp, eps_t)
+
+
+@njit(cache=True, error_model="numpy")
+def _newest_cross_sums(ms, sc, er, s1, L1, log_k, log_kl, e_k, e_kl, eps_t):
+    """``split="newest"``: the current part is p alone, so each former row's
+    A^C and B^C (ages ``0..L1-1``) is its kernel value with p, set exactly
+    (a sliding update would subtract the previous newest, its whole sum):
+    plain where the log is at least LINEAR_MIN, else on its log scale."""
+    width = ms.shape[1]
+    for lo, hi in _ranges(s1, 0, L1, width):
+        for j in range(uintp(lo), uintp(hi)):
+            for c, lv, ev in (
+                (1, log_k[2, j], e_k[2, j]),
+                (3, log_kl[2, j], e_kl[2, j]),
+            ):
+                if lv >= LINEAR_MIN:
+                    ms[c, j], sc[c, j], er[c, j] = ev, 0.0, eps_t * ev
+                else:
+                    ms[c, j], sc[c, j], er[c, j] = 1.0, lv, eps_t
 
 
 @njit(cache=True, error_model="numpy")
@@ -845,7 +869,19 @@ def _ts_step(ms, sc, er, s1, L1, nf2, move, slot_m, log_k, log_kl, scratch, ts, 
 
 @njit(cache=True, error_model="numpy")
 def step_kernel(
-    state, z, active, x_dim, sigma, sigma_y, rtol, out, env_lo, env_hi, ts, use_ts
+    state,
+    z,
+    active,
+    x_dim,
+    sigma,
+    sigma_y,
+    rtol,
+    out,
+    env_lo,
+    env_hi,
+    ts,
+    use_ts,
+    newest=False,
 ):
     """One step of envs ``env_lo..env_hi-1``, in place; see
     :func:`torchrl_maxconddiv.incremental.step`.
@@ -878,12 +914,12 @@ def step_kernel(
             continue
         win, ms, sc, er = window[n], mant[n], scale[n], err[n]
         full, move, s, s1, L1, L2, nf, nf2, zx, zy, eps_t = _push(
-            state, n, z, x_dim, cx, cy, zc
+            state, n, z, x_dim, cx, cy, zc, newest
         )
         slot_m = (s1 + nf) % width
         slot_p = (s1 + L1) % width
         ts_on = False
-        if use_ts:
+        if use_ts and not newest:
             meta = ts[8][n]
             if L1 == 0:  # a new episode: its own choice
                 meta[_TS_ON], ts[9][n] = 0, 0.0
@@ -903,8 +939,10 @@ def step_kernel(
         )
         _slide_sums(
             ms, sc, er, s1, L1, full, move, log_k, log_kl, e_k, e_kl, eps_t,
-            nf2 if ts_on else 0,
+            L1 if newest else (nf2 if ts_on else 0),
         )  # fmt: skip
+        if newest:  # every row but p is former: its cross sums are p's kernel
+            _newest_cross_sums(ms, sc, er, s1, L1, log_k, log_kl, e_k, e_kl, eps_t)
         _new_rows(
             ms, sc, er, s1, L2, nf2, move, slot_m, slot_p, log_k, log_kl, e_k, e_kl,
             scratch,
@@ -925,7 +963,7 @@ def step_kernel(
                 ms[c, j], sc[c, j], er[c, j] = 0.0, FLOOR, 0.0
         start[n] = s1
         length[n] = L2
-        if use_ts:
+        if use_ts and not newest:
             meta = ts[8][n]
             ts[9][n] = TS_DECAY * ts[9][n] + (1.0 - TS_DECAY) * refreshed[n]
             if ts[9][n] > TS_ON_ROWS:
@@ -1024,6 +1062,7 @@ def step_and_end(
     refreshed,
     ts,
     use_ts,
+    newest,
     n_chunks,
 ):
     """:func:`step_kernel` of the ``active`` envs, split into ``n_chunks``
@@ -1039,8 +1078,9 @@ def step_and_end(
     for c in prange(n_chunks):
         lo, hi = c * n_envs // n_chunks, (c + 1) * n_envs // n_chunks
         step_kernel(
-            state, z, active, x_dim, sigma, sigma_y, rtol, out, lo, hi, ts, use_ts
-        )
+            state, z, active, x_dim, sigma, sigma_y, rtol, out, lo, hi, ts, use_ts,
+            newest,
+        )  # fmt: skip
     return _end_windows(state[4], ends, reward)
 
 
@@ -1058,18 +1098,34 @@ def step_and_end_serial(
     refreshed,
     ts,
     use_ts,
+    newest,
     n_chunks,
 ):
     """:func:`step_and_end` in the calling thread (``n_chunks`` is ignored)."""
     out = (reward, refreshed)
     n = z.shape[0]
-    step_kernel(state, z, active, x_dim, sigma, sigma_y, rtol, out, 0, n, ts, use_ts)
+    step_kernel(
+        state, z, active, x_dim, sigma, sigma_y, rtol, out, 0, n, ts, use_ts, newest
+    )
     return _end_windows(state[4], ends, reward)
 
 
 @njit(cache=True, error_model="numpy")
 def _trajectory_chunk(
-    state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, ts, use_ts, lo, hi
+    state,
+    z,
+    done,
+    x_dim,
+    sigma,
+    sigma_y,
+    rtol,
+    reward,
+    refreshed,
+    ts,
+    use_ts,
+    newest,
+    lo,
+    hi,
 ):
     """Envs ``lo:hi`` of :func:`trajectory_step` through all ``T`` steps."""
     steps, n_envs = z.shape[0], z.shape[1]
@@ -1081,8 +1137,9 @@ def _trajectory_chunk(
     for t in range(steps):
         out = (reward[t], step_refreshed)
         step_kernel(
-            state, z[t], active, x_dim, sigma, sigma_y, rtol, out, lo, hi, ts, use_ts
-        )
+            state, z[t], active, x_dim, sigma, sigma_y, rtol, out, lo, hi, ts, use_ts,
+            newest,
+        )  # fmt: skip
         for n in range(lo, hi):
             refreshed[n] += step_refreshed[n]
             if done[t, n]:
@@ -1100,7 +1157,19 @@ def _all_finite(reward):
 
 @njit(cache=True, error_model="numpy", parallel=True)
 def trajectory_step(
-    state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, ts, use_ts, n_chunks
+    state,
+    z,
+    done,
+    x_dim,
+    sigma,
+    sigma_y,
+    rtol,
+    reward,
+    refreshed,
+    ts,
+    use_ts,
+    newest,
+    n_chunks,
 ):
     """``T`` steps of every env: ``z`` ``[T, N, d]`` float64, ``done`` ``[T, N]``
     bool (an env's window is emptied after a step where it is set).
@@ -1117,20 +1186,32 @@ def trajectory_step(
         hi = (c + 1) * n_envs // n_chunks
         _trajectory_chunk(
             state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, ts,
-            use_ts, lo, hi,
+            use_ts, newest, lo, hi,
         )  # fmt: skip
     return _all_finite(reward)
 
 
 @njit(cache=True, error_model="numpy")
 def trajectory_step_serial(
-    state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, ts, use_ts, n_chunks
+    state,
+    z,
+    done,
+    x_dim,
+    sigma,
+    sigma_y,
+    rtol,
+    reward,
+    refreshed,
+    ts,
+    use_ts,
+    newest,
+    n_chunks,
 ):
     """:func:`trajectory_step` in the calling thread (``n_chunks`` is ignored)."""
     n = z.shape[1]
     _trajectory_chunk(
         state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, ts, use_ts,
-        0, n,
+        newest, 0, n,
     )  # fmt: skip
     return _all_finite(reward)
 
@@ -1140,6 +1221,10 @@ def trajectory_step_serial(
 #: (``benchmarks/kernel_threads.py`` measures where two threads pay).
 WORK_PER_THREAD = 200_000
 
+
+#: The window splits the kernel steps (``window.split_bounds``): ``"halves"``,
+#: and ``"newest"`` (the former part all but the newest transition).
+KERNEL_SPLITS = ("halves", "newest")
 
 #: The serial twin of each parallel entry.
 _SERIAL_TWIN = {
@@ -1221,6 +1306,12 @@ class KernelStepper:
             as :class:`~torchrl_maxconddiv.engine.KernelEngine`'s; off past
             :data:`TWO_STACKS_MAX_BYTES` (``32 N (W / 2 + 2) W`` bytes).
             Defaults to ``False``.
+        split (str, optional): how each window is cut into former and
+            current (:func:`~torchrl_maxconddiv.window.split_bounds`):
+            ``"halves"`` (the default) or ``"newest"`` (the current part is
+            the newest transition alone: every former row's cross sums are
+            its kernel value with it, set exactly at each step; no stacks).
+            Per-step stepping only (:meth:`step_trajectory` cuts halves).
 
     Examples:
         >>> import torch
@@ -1233,7 +1324,7 @@ class KernelStepper:
         ([8, 8], torch.Size([2]))
     """
 
-    def __init__(self, state, two_stacks: bool = False) -> None:
+    def __init__(self, state, two_stacks: bool = False, split: str = "halves") -> None:
         if not kernel_applies(state):
             raise ValueError(
                 "backend='cpu_kernel' needs a float64 state on the CPU "
@@ -1255,7 +1346,18 @@ class KernelStepper:
         self._max_threads = max_threads()
         width = state.mant.shape[2]
         stack_bytes = 32 * n_envs * (width // 2 + 2) * width
-        self.two_stacks = bool(two_stacks) and stack_bytes <= TWO_STACKS_MAX_BYTES
+        if split not in KERNEL_SPLITS:
+            raise ValueError(
+                f"split must be one of {KERNEL_SPLITS} on this kernel, got {split!r}."
+            )
+        self.split = split
+        self._newest = split == "newest"
+        # (the current part of "newest" is one transition: no stacks to keep)
+        self.two_stacks = (
+            bool(two_stacks)
+            and not self._newest
+            and stack_bytes <= TWO_STACKS_MAX_BYTES
+        )
         self._ts = two_stack_arrays(n_envs if self.two_stacks else 0, width)
 
     def invalidate(self) -> None:
@@ -1378,6 +1480,8 @@ class KernelStepper:
         core's cache over the ``T`` steps.
         """
         n_envs, dim = self._z.shape
+        if self._newest:
+            raise ValueError("step_trajectory cuts windows into halves only.")
         if z.dim() != 3 or z.shape[0] != n_envs or z.shape[2] != dim:
             raise ValueError(
                 f"step_trajectory: z must be [{n_envs}, T, {dim}], got "
@@ -1435,5 +1539,6 @@ class KernelStepper:
             self._refreshed,
             self._ts,
             self.two_stacks,
+            self._newest,
             threads,
         )

@@ -203,9 +203,9 @@ class KernelEngine(Engine):
     (one compiled pass gathers, casts and checks them; no torch bookkeeping).
     """
 
-    def __init__(self, state, tau, sigma, sigma_y) -> None:
+    def __init__(self, state, tau, sigma, sigma_y, split: Split = "halves") -> None:
         super().__init__(state, tau, sigma, sigma_y)
-        self.stepper = KernelStepper(self._sliding(), two_stacks=True)
+        self.stepper = KernelStepper(self._sliding(), two_stacks=True, split=split)
 
     def step(self, s_t, a_t, s_next, ended, step_mask):
         if any(t.dtype not in _GATHERED for t in (s_t, a_t, s_next)):
@@ -280,24 +280,37 @@ def choose_engine(
     ``exact`` (the divergence) if given, cutting windows by ``split``, else
     :class:`CompiledEngine` with ``compile``, else :class:`KernelEngine` where
     the kernel applies (float64 on CPU), else :class:`TorchEngine`. The
-    incremental engines cut windows into halves: another ``split`` needs
-    ``exact``."""
+    incremental engines cut windows into halves; the kernel also steps
+    ``split="newest"`` (the only incremental engine that does); ``"overlap"``
+    needs ``exact``."""
     _check_engine_split(split, exact)
     if exact is not None:
         return ExactEngine(state, tau, sigma, sigma_y, exact, split)
+    sliding = inc.SlidingState(*(state.get(name) for name in INCREMENTAL_ENTRIES))
+    if split != "halves":
+        if compile or not kernel_applies(sliding):
+            raise ValueError(
+                f"split={split!r} incremental runs on the CPU kernel only (a "
+                "float64 state on the CPU, compile=False); use the exact engine "
+                "(MaxCondDivTransform(method='exact')) elsewhere."
+            )
+        return KernelEngine(state, tau, sigma, sigma_y, split)
     if compile:
         return CompiledEngine(state, tau, sigma, sigma_y)
-    sliding = inc.SlidingState(*(state.get(name) for name in INCREMENTAL_ENTRIES))
     if kernel_applies(sliding):
         return KernelEngine(state, tau, sigma, sigma_y)
     return TorchEngine(state, tau, sigma, sigma_y)
 
 
+#: The splits of the incremental engines (``"newest"``: the CPU kernel only).
+INCREMENTAL_SPLITS = ("halves", "newest")
+
+
 def _check_engine_split(split: object, exact: Callable | None) -> None:
-    if check_split(split) != "halves" and exact is None:
+    if check_split(split) not in INCREMENTAL_SPLITS and exact is None:
         raise ValueError(
             f"split={split!r} needs the exact engine: the incremental ones "
-            "update the row sums of halves (split='halves') only."
+            f"update the row sums of {INCREMENTAL_SPLITS} only."
         )
 
 
