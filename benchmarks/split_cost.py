@@ -6,12 +6,12 @@
 For random-action transitions of each env (:func:`benchmarks.run.env_transitions`,
 the paper's dims), ``--batch`` envs, a window of ``--width`` = 2 tau, sigma = 1,
 after the windows fill: the microseconds per env-step of the CPU kernel
-(:class:`~torchrl_maxconddiv.incremental.KernelStepper`) with ``split="halves"``
-and ``split="newest"``, and of the exact estimator on every window
+(:class:`~torchrl_maxconddiv.incremental.KernelStepper`) with each split, and of
+the exact estimator on every window
 (:func:`~torchrl_maxconddiv.window.window_divergence` with
 :func:`~torchrl_maxconddiv.ccsd`, what ``method="exact"`` computes) for the three
 splits, timed in this process, one thread (the exact estimator over the first
-``--exact-steps`` steps only: it is slow). ``"overlap"`` has no O(tau d) path.
+``--exact-steps`` steps only: it is slow).
 Writes ``split_cost.json`` and ``split_cost.md`` to ``--out``.
 """
 
@@ -66,7 +66,7 @@ def measure(envs, width: int, batch: int, steps: int, exact_steps: int) -> list[
         z = env_transitions(env, batch, width + steps, seed=0)
         kernel_us(z[: width + 5], width, ds + da, "newest")  # compile
         row = {"env": env, "d": 2 * ds + da, "two_tau": width, "batch": batch}
-        for split in ("halves", "newest"):
+        for split in SPLITS:
             row[f"kernel_{split}_us"] = min(
                 kernel_us(z, width, ds + da, split) for _ in range(2)
             )
@@ -87,17 +87,21 @@ def markdown(result: dict) -> str:
         "full windows. Microseconds per env-step; `kernel`: the O(tau d) CPU "
         "kernel, `exact`: the divergence recomputed on every window (O(tau^2 d)).",
         "",
-        "| env | d | 2 tau | envs | kernel halves | kernel newest | exact halves "
-        "| exact overlap | exact newest | exact / kernel, newest |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| env | d | 2 tau | envs | kernel halves | kernel overlap | kernel newest "
+        "| exact halves | exact overlap | exact newest | exact / kernel, halves "
+        "| overlap | newest |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: "
+        "| ---: | ---: | ---: |",
     ]
     for r in result["rows"]:
         lines.append(
             f"| {r['env']} | {r['d']} | {r['two_tau']} | {r['batch']} "
-            f"| {r['kernel_halves_us']:.1f} | {r['kernel_newest_us']:.1f} "
-            f"| {r['exact_halves_us']:.0f} | {r['exact_overlap_us']:.0f} "
-            f"| {r['exact_newest_us']:.0f} "
-            f"| {r['exact_newest_us'] / r['kernel_newest_us']:.0f}x |"
+            + "".join(f"| {r[f'kernel_{s}_us']:.1f} " for s in SPLITS)
+            + "".join(f"| {r[f'exact_{s}_us']:.0f} " for s in SPLITS)
+            + "".join(
+                f"| {r[f'exact_{s}_us'] / r[f'kernel_{s}_us']:.0f}x " for s in SPLITS
+            )
+            + "|"
         )
     return "\n".join(lines) + "\n"
 

@@ -674,14 +674,17 @@ def test_reward_term_is_the_log_ratio(log_m, scales):
     np.testing.assert_allclose(got, expected, rtol=1e-13, atol=1e-12)
 
 
-class TestNewestSplit:
+@pytest.mark.parametrize("split", ["newest", "overlap"])
+class TestNewestAndOverlapSplits:
     """The kernel's ``split="newest"`` (the current part is the newest
-    transition alone) against the plain float64 formula of the reference, on
-    fresh random windows with episode ends; and on far-apart data (sums on
-    their log scale) against the package's log-domain estimator."""
+    transition alone) and ``"overlap"`` (the whole window; the former part of
+    both is the oldest ``n - 1``) against the plain float64 formula of the
+    reference, on fresh random windows with episode ends; and on far-apart
+    data (sums on their log scale) against the package's log-domain
+    estimator."""
 
     @staticmethod
-    def _reference(state, x_dim):
+    def _reference(state, x_dim, split):
         from reference import ccsd_reference
 
         win, lengths = inc.window_view(state)
@@ -691,51 +694,57 @@ class TestNewestSplit:
                 out.append(0.0)
                 continue
             x, y = w[:n, :x_dim], w[:n, x_dim:]
-            out.append(ccsd_reference(x[:-1], y[:-1], x[-1:], y[-1:], 1.0))
+            first = n - 1 if split == "newest" else 0
+            out.append(ccsd_reference(x[:-1], y[:-1], x[first:], y[first:], 1.0))
         return np.array(out)
 
     @settings(max_examples=8, deadline=None)
     @given(seed=st.integers(0, 10_000), scale=st.sampled_from([0.2, 0.6, 1.5]))
-    def test_matches_the_plain_formula(self, seed, scale):
+    def test_matches_the_plain_formula(self, split, seed, scale):
         gen = torch.Generator().manual_seed(seed)
         n_envs, width, x_dim, dim = 3, 10, 3, 5
         state = inc.init_state(n_envs, width, dim)
-        stepper = inc.KernelStepper(state, split="newest")
+        stepper = inc.KernelStepper(state, split=split)
         nonzero = 0
         for t in range(35):
             z = scale * torch.randn(n_envs, dim, generator=gen, dtype=torch.float64)
             reward = stepper(z, x_dim, 1.0, 1.0)
             np.testing.assert_allclose(
-                reward.numpy(), self._reference(state, x_dim), rtol=1e-9, atol=1e-12
+                reward.numpy(),
+                self._reference(state, x_dim, split),
+                rtol=1e-9,
+                atol=1e-12,
             )
             nonzero += int((reward.abs() > 1e-3).sum())
             if t % 11 == 10:  # an episode ends
                 state.length[t % n_envs] = 0
         assert nonzero > 20
 
-    def test_far_apart_data_on_the_log_scale(self):
+    def test_far_apart_data_on_the_log_scale(self, split):
         from torchrl_maxconddiv.window import window_divergence
 
         gen = torch.Generator().manual_seed(7)
         state = inc.init_state(2, 12, 5)
-        stepper = inc.KernelStepper(state, split="newest")
+        stepper = inc.KernelStepper(state, split=split)
         for _ in range(40):
             z = 30.0 * torch.randn(2, 5, generator=gen, dtype=torch.float64)
             reward = stepper(z, 3, 1.0, 1.0)
             win, lengths = inc.window_view(state)
             expected = window_divergence(
-                win, lengths, 3, ccsd, split="newest", sigma=1.0, sigma_y=1.0
+                win, lengths, 3, ccsd, split=split, sigma=1.0, sigma_y=1.0
             )
             torch.testing.assert_close(reward, expected, rtol=1e-9, atol=1e-9)
         assert (state.scale != 0).any()  # some sums did go to their log scale
-        assert reward.abs().min() > 1.0
+        # isolated samples: the whole window barely differs from its oldest
+        # n - 1 under "overlap" (~0.09 at n = 12), unlike the newest alone
+        assert reward.abs().min() > (1.0 if split == "newest" else 0.05)
 
-    def test_trajectory_and_unknown_splits_refused(self):
+    def test_trajectory_and_unknown_splits_refused(self, split):
         state = inc.init_state(2, 8, 5)
-        stepper = inc.KernelStepper(state, split="newest")
+        stepper = inc.KernelStepper(state, split=split)
         with pytest.raises(ValueError, match="halves only"):
             stepper.step_trajectory(
                 torch.zeros(2, 3, 5), 3, 1.0, 1.0, torch.zeros(2, 3, dtype=torch.bool)
             )
         with pytest.raises(ValueError, match="split must be one of"):
-            inc.KernelStepper(state, split="overlap")
+            inc.KernelStepper(state, split="thirds")

@@ -268,8 +268,8 @@ class TestTransformSplits:
             engines[split] = (transform.method, type(transform._windows.engine))
         assert engines == {
             "halves": ("incremental", KernelEngine),
-            "overlap": ("exact", ExactEngine),
-            "newest": ("incremental", KernelEngine),  # the CPU kernel's O(tau d)
+            "overlap": ("incremental", KernelEngine),  # the CPU kernel's O(tau d)
+            "newest": ("incremental", KernelEngine),
         }
         exact = MaxCondDivTransform(TAU, SIGMA, split="newest", method="exact")
         rollout(exact, steps=3)
@@ -282,20 +282,18 @@ class TestTransformSplits:
         with pytest.raises(ValueError, match=match):
             MaxCondDivTransform(TAU, split=bad)
 
-    def test_incremental_method_refuses_overlap(self):
-        with pytest.raises(ValueError, match="method='incremental'.*method='exact'"):
-            MaxCondDivTransform(TAU, split="overlap", method="incremental")
-
-    def test_newest_incremental_off_the_kernel_names_the_way_out(self):
-        windows = Windows(TAU, SIGMA, SIGMA, split="newest", compile=True)
+    @pytest.mark.parametrize("split", NEW_SPLITS)
+    def test_off_the_kernel_names_the_way_out(self, split):
+        windows = Windows(TAU, SIGMA, SIGMA, split=split, compile=True)
         with pytest.raises(ValueError, match="CPU kernel only.*method='exact'"):
             windows.prepare(torch.Size([2]), 5, "cpu")
 
-    def test_newest_incremental_equals_exact(self):
+    @pytest.mark.parametrize("split", NEW_SPLITS)
+    def test_incremental_equals_exact(self, split):
         # both engines on the same rollouts with partial resets, to rounding
-        fast = rollout(MaxCondDivTransform(TAU, SIGMA, split="newest"), steps=40)
+        fast = rollout(MaxCondDivTransform(TAU, SIGMA, split=split), steps=40)
         exact = rollout(
-            MaxCondDivTransform(TAU, SIGMA, split="newest", method="exact"), steps=40
+            MaxCondDivTransform(TAU, SIGMA, split=split, method="exact"), steps=40
         )
         torch.testing.assert_close(
             fast["next", "intrinsic_reward"],

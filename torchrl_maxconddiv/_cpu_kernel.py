@@ -50,6 +50,13 @@ _HUGE = float(np.finfo(np.float64).max)
 # an empty sum's log scale, as the torch step (incremental._floor(torch.float64))
 FLOOR = float(np.finfo(np.float64).min) / 64
 
+#: The kernel's code of each window split (``split_code`` of the entries).
+#: ``"overlap"`` (former = the oldest n - 1, current = all n) keeps the state of
+#: ``"newest"`` (former = the oldest n - 1, current = the newest alone): a sum
+#: over the whole window is the former sum plus the newest's kernel value.
+SPLIT_HALVES, SPLIT_NEWEST, SPLIT_OVERLAP = 0, 1, 2
+SPLIT_CODES = {"halves": SPLIT_HALVES, "newest": SPLIT_NEWEST, "overlap": SPLIT_OVERLAP}
+
 # Only the distance loops are re-associated (vectorised sums of squares).
 _FAST = {"reassoc", "contract", "nsz"}
 
@@ -455,6 +462,8 @@ def _scratch(dim, width):
         np.empty(4, dtype=np.int64),  # count of logs per group
         np.empty(4),  # total per group
         np.empty(dim),  # zc: the new transition, anchored
+        np.empty((4, width)),  # sums of "overlap" (_overlap_sums): mantissas
+        np.empty((4, width)),  # ... and log scales
     )
 
 
@@ -679,11 +688,12 @@ def _refresh(win, ms, sc, er, s1, L2, nf2, x_dim, cx, cy, rtol, scratch):
 
 
 @njit(cache=True, error_model="numpy")
-def _divergence(ms, sc, s1, L2, nf2, scratch):
-    """The divergence (log S_f - log X_fc) + (log S_c - log X_cf) (phase 5):
-    the terms of plain rows as ratios (A^F >= 1 on F rows, A^C >= 1 on C
-    rows), the others as logs. Groups: 0 S_f, 1 X_fc (F rows), 2 S_c, 3 X_cf
-    (C rows)."""
+def _divergence(ms, sc, s1, L2, nf2, c_lo, scratch):
+    """The divergence (log S_f - log X_fc) + (log S_c - log X_cf) (phase 5)
+    of F rows (ages ``0..nf2-1``) and C rows (ages ``c_lo..L2-1``: ``nf2``
+    for disjoint parts, ``0`` for ``"overlap"``): the terms of plain rows as
+    ratios (A^F >= 1 on F rows, A^C >= 1 on C rows), the others as logs.
+    Groups: 0 S_f, 1 X_fc (F rows), 2 S_c, 3 X_cf (C rows)."""
     logs, lin, count, total = scratch[11], scratch[12], scratch[13], scratch[14]
     width = ms.shape[1]
     lin[:] = 0.0
@@ -691,31 +701,61 @@ def _divergence(ms, sc, s1, L2, nf2, scratch):
     n_log = 0
     for lo, hi in _ranges(s1, 0, nf2, width):
         n_log += _plain_reward_sums(ms, sc, lo, hi, True, lin)
-    for lo, hi in _ranges(s1, nf2, L2, width):
+    for lo, hi in _ranges(s1, c_lo, L2, width):
         n_log += _plain_reward_sums(ms, sc, lo, hi, False, lin)
     if n_log:  # some sums on a log scale: term by term
         lin[:] = 0.0
-    for a in range(L2 if n_log else 0):
-        j = _slot(s1, a, width)
-        g = 0 if a < nf2 else 2
-        own, other = (0, 1) if g == 0 else (1, 0)  # A of its half, the other
-        b_own, b_other = own + 2, other + 2
-        if sc[own, j] == 0.0 and sc[b_own, j] == 0.0:
-            lin[g] += ms[b_own, j] / ms[own, j] / ms[own, j]
-        else:
-            logs[g, count[g]] = _term(ms, sc, b_own, own, own, j)
-            count[g] += 1
-        if sc[own, j] == 0.0 and sc[other, j] == 0.0 and sc[b_other, j] == 0.0:
-            lin[g + 1] += ms[b_other, j] / ms[other, j] / ms[own, j]
-        else:
-            logs[g + 1, count[g + 1]] = _term(ms, sc, b_other, other, own, j)
-            count[g + 1] += 1
+        for a in range(nf2):
+            _row_terms(ms, sc, _slot(s1, a, width), 0, lin, logs, count)
+        for a in range(c_lo, L2):
+            _row_terms(ms, sc, _slot(s1, a, width), 2, lin, logs, count)
     for g in range(4):
         if lin[g] > 0.0:
             logs[g, count[g]] = math.log(lin[g])
             count[g] += 1
         total[g] = _lse(logs[g], 0, count[g])
     return (total[0] - total[1]) + (total[2] - total[3])
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _row_terms(ms, sc, j, g, lin, logs, count):
+    """Row ``j``'s two reward terms into group ``g`` (0: an F row, 2: a C
+    row) and ``g + 1``: plain ratios into ``lin``, the others as logs."""
+    own, other = (0, 1) if g == 0 else (1, 0)  # A of its part, the other
+    b_own, b_other = own + 2, other + 2
+    if sc[own, j] == 0.0 and sc[b_own, j] == 0.0:
+        lin[g] += ms[b_own, j] / ms[own, j] / ms[own, j]
+    else:
+        logs[g, count[g]] = _term(ms, sc, b_own, own, own, j)
+        count[g] += 1
+    if sc[own, j] == 0.0 and sc[other, j] == 0.0 and sc[b_other, j] == 0.0:
+        lin[g + 1] += ms[b_other, j] / ms[other, j] / ms[own, j]
+    else:
+        logs[g + 1, count[g + 1]] = _term(ms, sc, b_other, other, own, j)
+        count[g + 1] += 1
+
+
+@njit(cache=True, error_model="numpy")
+def _overlap_sums(ms, sc, s1, L2, cm, cs):
+    """``split="overlap"`` from the state of ``"newest"``: rows 0 and 2 of
+    ``(cm, cs)`` are each row's A^F and B^F, rows 1 and 3 its sums over the
+    whole window, A^F + A^N and B^F + B^N (N: the newest transition, whose
+    kernel values ``"newest"`` holds as the cross sums). Sums of positive
+    terms: no cancellation; a log-add where either is on a log scale."""
+    width = ms.shape[1]
+    for lo, hi in _ranges(s1, 0, L2, width):
+        for j in range(uintp(lo), uintp(hi)):
+            for f in (0, 2):
+                c = f + 1
+                cm[f, j], cs[f, j] = ms[f, j], sc[f, j]
+                if sc[f, j] == 0.0 and sc[c, j] == 0.0:
+                    cm[c, j], cs[c, j] = ms[f, j] + ms[c, j], 0.0
+                else:
+                    l_f = math.log(max(ms[f, j], _TINY)) + sc[f, j]
+                    l_c = math.log(max(ms[c, j], _TINY)) + sc[c, j]
+                    top = max(l_f, l_c)
+                    cm[c, j] = _exp(l_f - top) + _exp(l_c - top)
+                    cs[c, j] = top
 
 
 # -- The current half's cross sums without subtraction (the "two stacks") --
@@ -881,7 +921,7 @@ def step_kernel(
     env_hi,
     ts,
     use_ts,
-    newest=False,
+    split_code=SPLIT_HALVES,
 ):
     """One step of envs ``env_lo..env_hi-1``, in place; see
     :func:`torchrl_maxconddiv.incremental.step`.
@@ -896,7 +936,9 @@ def step_kernel(
     (:func:`_ts_step`; ``ts`` their arrays, rebuilt by :func:`_ts_rebuild`
     when their block is used up or the window changed outside this kernel),
     :func:`_refresh`, clearing the slots outside the window,
-    :func:`_divergence`.
+    :func:`_divergence`. ``split_code``: :data:`SPLIT_CODES` of the split
+    (``"overlap"`` steps the state of ``"newest"``; only its divergence
+    differs, :func:`_overlap_sums`).
     """
     window, sqnorm, start, length = state[0], state[2], state[3], state[4]
     mant, scale, err = state[5], state[6], state[7]
@@ -907,6 +949,7 @@ def step_kernel(
     scratch = _scratch(dim, width)
     sq, log_k, log_kl, e_k, e_kl, bits, queries = scratch[:7]
     zc = scratch[15]
+    newest = split_code != SPLIT_HALVES
     for n in range(env_lo, env_hi):
         reward[n] = 0.0
         refreshed[n] = 0
@@ -971,8 +1014,12 @@ def step_kernel(
             if meta[_TS_ON] == 1 and (not ts_on or meta[_TS_PTR] == meta[_TS_LEN]):
                 _ts_rebuild(win, s1, L2, nf2, x_dim, cx, cy, scratch, ts, n)
             meta[_TS_START], meta[_TS_LENGTH] = s1, L2
-        if L2 >= 2:
-            reward[n] = _divergence(ms, sc, s1, L2, nf2, scratch)
+        if L2 >= 2 and split_code == SPLIT_OVERLAP:  # C: the whole window
+            cm, cs = scratch[16], scratch[17]
+            _overlap_sums(ms, sc, s1, L2, cm, cs)
+            reward[n] = _divergence(cm, cs, s1, L2, nf2, 0, scratch)
+        elif L2 >= 2:
+            reward[n] = _divergence(ms, sc, s1, L2, nf2, nf2, scratch)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -1062,7 +1109,7 @@ def step_and_end(
     refreshed,
     ts,
     use_ts,
-    newest,
+    split_code,
     n_chunks,
 ):
     """:func:`step_kernel` of the ``active`` envs, split into ``n_chunks``
@@ -1079,7 +1126,7 @@ def step_and_end(
         lo, hi = c * n_envs // n_chunks, (c + 1) * n_envs // n_chunks
         step_kernel(
             state, z, active, x_dim, sigma, sigma_y, rtol, out, lo, hi, ts, use_ts,
-            newest,
+            split_code,
         )  # fmt: skip
     return _end_windows(state[4], ends, reward)
 
@@ -1098,14 +1145,14 @@ def step_and_end_serial(
     refreshed,
     ts,
     use_ts,
-    newest,
+    split_code,
     n_chunks,
 ):
     """:func:`step_and_end` in the calling thread (``n_chunks`` is ignored)."""
     out = (reward, refreshed)
     n = z.shape[0]
     step_kernel(
-        state, z, active, x_dim, sigma, sigma_y, rtol, out, 0, n, ts, use_ts, newest
+        state, z, active, x_dim, sigma, sigma_y, rtol, out, 0, n, ts, use_ts, split_code
     )
     return _end_windows(state[4], ends, reward)
 
@@ -1123,7 +1170,7 @@ def _trajectory_chunk(
     refreshed,
     ts,
     use_ts,
-    newest,
+    split_code,
     lo,
     hi,
 ):
@@ -1138,7 +1185,7 @@ def _trajectory_chunk(
         out = (reward[t], step_refreshed)
         step_kernel(
             state, z[t], active, x_dim, sigma, sigma_y, rtol, out, lo, hi, ts, use_ts,
-            newest,
+            split_code,
         )  # fmt: skip
         for n in range(lo, hi):
             refreshed[n] += step_refreshed[n]
@@ -1168,7 +1215,7 @@ def trajectory_step(
     refreshed,
     ts,
     use_ts,
-    newest,
+    split_code,
     n_chunks,
 ):
     """``T`` steps of every env: ``z`` ``[T, N, d]`` float64, ``done`` ``[T, N]``
@@ -1186,7 +1233,7 @@ def trajectory_step(
         hi = (c + 1) * n_envs // n_chunks
         _trajectory_chunk(
             state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, ts,
-            use_ts, newest, lo, hi,
+            use_ts, split_code, lo, hi,
         )  # fmt: skip
     return _all_finite(reward)
 
@@ -1204,14 +1251,14 @@ def trajectory_step_serial(
     refreshed,
     ts,
     use_ts,
-    newest,
+    split_code,
     n_chunks,
 ):
     """:func:`trajectory_step` in the calling thread (``n_chunks`` is ignored)."""
     n = z.shape[1]
     _trajectory_chunk(
         state, z, done, x_dim, sigma, sigma_y, rtol, reward, refreshed, ts, use_ts,
-        newest, 0, n,
+        split_code, 0, n,
     )  # fmt: skip
     return _all_finite(reward)
 
@@ -1223,8 +1270,9 @@ WORK_PER_THREAD = 200_000
 
 
 #: The window splits the kernel steps (``window.split_bounds``): ``"halves"``,
-#: and ``"newest"`` (the former part all but the newest transition).
-KERNEL_SPLITS = ("halves", "newest")
+#: ``"newest"`` (the former part all but the newest transition) and
+#: ``"overlap"`` (the same former part, against the whole window).
+KERNEL_SPLITS = tuple(SPLIT_CODES)
 
 #: The serial twin of each parallel entry.
 _SERIAL_TWIN = {
@@ -1308,10 +1356,13 @@ class KernelStepper:
             Defaults to ``False``.
         split (str, optional): how each window is cut into former and
             current (:func:`~torchrl_maxconddiv.window.split_bounds`):
-            ``"halves"`` (the default) or ``"newest"`` (the current part is
+            ``"halves"`` (the default), ``"newest"`` (the current part is
             the newest transition alone: every former row's cross sums are
-            its kernel value with it, set exactly at each step; no stacks).
-            Per-step stepping only (:meth:`step_trajectory` cuts halves).
+            its kernel value with it, set exactly at each step; no stacks) or
+            ``"overlap"`` (the current part is the whole window: the state of
+            ``"newest"``, each row's sums over the window being its former
+            sums plus its kernel value with the newest). Per-step stepping
+            only (:meth:`step_trajectory` cuts halves).
 
     Examples:
         >>> import torch
@@ -1351,11 +1402,11 @@ class KernelStepper:
                 f"split must be one of {KERNEL_SPLITS} on this kernel, got {split!r}."
             )
         self.split = split
-        self._newest = split == "newest"
+        self._split_code = SPLIT_CODES[split]
         # (the current part of "newest" is one transition: no stacks to keep)
         self.two_stacks = (
             bool(two_stacks)
-            and not self._newest
+            and split == "halves"
             and stack_bytes <= TWO_STACKS_MAX_BYTES
         )
         self._ts = two_stack_arrays(n_envs if self.two_stacks else 0, width)
@@ -1480,7 +1531,7 @@ class KernelStepper:
         core's cache over the ``T`` steps.
         """
         n_envs, dim = self._z.shape
-        if self._newest:
+        if self.split != "halves":
             raise ValueError("step_trajectory cuts windows into halves only.")
         if z.dim() != 3 or z.shape[0] != n_envs or z.shape[2] != dim:
             raise ValueError(
@@ -1539,6 +1590,6 @@ class KernelStepper:
             self._refreshed,
             self._ts,
             self.two_stacks,
-            self._newest,
+            self._split_code,
             threads,
         )

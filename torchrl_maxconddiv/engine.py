@@ -281,9 +281,9 @@ def choose_engine(
     :class:`CompiledEngine` with ``compile``, else :class:`KernelEngine` where
     the kernel applies (float64 on CPU), else :class:`TorchEngine`. The
     incremental engines cut windows into halves; the kernel also steps
-    ``split="newest"`` (the only incremental engine that does); ``"overlap"``
-    needs ``exact``."""
-    _check_engine_split(split, exact)
+    ``split="newest"`` and ``"overlap"`` (the only incremental engine that
+    does)."""
+    check_split(split)
     if exact is not None:
         return ExactEngine(state, tau, sigma, sigma_y, exact, split)
     sliding = inc.SlidingState(*(state.get(name) for name in INCREMENTAL_ENTRIES))
@@ -300,18 +300,6 @@ def choose_engine(
     if kernel_applies(sliding):
         return KernelEngine(state, tau, sigma, sigma_y)
     return TorchEngine(state, tau, sigma, sigma_y)
-
-
-#: The splits of the incremental engines (``"newest"``: the CPU kernel only).
-INCREMENTAL_SPLITS = ("halves", "newest")
-
-
-def _check_engine_split(split: object, exact: Callable | None) -> None:
-    if check_split(split) not in INCREMENTAL_SPLITS and exact is None:
-        raise ValueError(
-            f"split={split!r} needs the exact engine: the incremental ones "
-            f"update the row sums of {INCREMENTAL_SPLITS} only."
-        )
 
 
 class Windows:
@@ -365,7 +353,7 @@ class Windows:
         compile: bool = False,
         split: Split = "halves",
     ) -> None:
-        _check_engine_split(split, exact)
+        check_split(split)
         self.tau, self.sigma, self.sigma_y = tau, sigma, sigma_y
         self.exact, self.compile, self.split = exact, compile, split
         self.state: TensorDict | None = None

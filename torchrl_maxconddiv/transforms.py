@@ -26,7 +26,7 @@ from torchrl.envs.transforms import Transform, UnaryTransform
 
 from torchrl_maxconddiv._compat import get_entry
 from torchrl_maxconddiv.batched import Carry, trajectory_ccsd
-from torchrl_maxconddiv.engine import INCREMENTAL_SPLITS, Windows
+from torchrl_maxconddiv.engine import Windows
 from torchrl_maxconddiv.estimators import cmmd, conditional_kl
 from torchrl_maxconddiv.functional import ccsd, joint_csd
 from torchrl_maxconddiv.intrinsic import IntrinsicRewardTransform, all_finite
@@ -326,11 +326,11 @@ class MaxCondDivTransform(_WindowRewardTransform):
         method (str, optional): ``"incremental"``: O(tau d) per env and step by
             updating kernel row sums (:mod:`torchrl_maxconddiv.incremental`),
             equal to the exact estimator up to rounding, conditional divergence
-            and ``split="halves"`` (any device) or ``"newest"`` (the CPU
-            kernel: a float64 state on the CPU) only; ``"exact"``: recompute
-            the divergence on every window, O(tau^2 d). Defaults to ``None``:
-            ``"incremental"`` for the conditional divergence with
-            ``split="halves"`` or ``"newest"``, ``"exact"`` otherwise.
+            and ``split="halves"`` (any device), ``"newest"`` or ``"overlap"``
+            (the CPU kernel: a float64 state on the CPU) only; ``"exact"``:
+            recompute the divergence on every window, O(tau^2 d). Defaults to
+            ``None``: ``"incremental"`` for the conditional divergence,
+            ``"exact"`` otherwise.
         compile (bool, optional): run the incremental step's torch ops through
             :func:`torch.compile` (for GPUs; on CPU the default compiled
             kernel is faster). Defaults to ``False``.
@@ -404,8 +404,7 @@ class MaxCondDivTransform(_WindowRewardTransform):
             reset_key=reset_key,
         )
         if method is None:
-            incremental = divergence == "conditional" and split in INCREMENTAL_SPLITS
-            method = "incremental" if incremental else "exact"
+            method = "incremental" if divergence == "conditional" else "exact"
         if method not in ("incremental", "exact"):
             raise ValueError(
                 f"method must be 'incremental' or 'exact', got {method!r}."
@@ -414,12 +413,6 @@ class MaxCondDivTransform(_WindowRewardTransform):
             raise ValueError(
                 "method='incremental' computes the conditional divergence only; "
                 f"use method='exact' with divergence={divergence!r}."
-            )
-        if method == "incremental" and split not in INCREMENTAL_SPLITS:
-            raise ValueError(
-                "method='incremental' updates the row sums of the splits "
-                f"{INCREMENTAL_SPLITS} only; use method='exact' with "
-                f"split={split!r}."
             )
         if divergence == "kl" and split != "halves":
             raise ValueError(
