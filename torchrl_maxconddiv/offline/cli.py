@@ -1,4 +1,5 @@
-"""The ``collect``, ``offline``, ``online`` and ``table4`` commands of ``maxconddiv``.
+"""The ``collect``, ``export-minari``, ``offline``, ``online`` and ``table4``
+commands of ``maxconddiv``.
 
 :func:`add_commands` adds their parsers to the main parser's subparsers;
 :data:`COMMANDS` maps each name to its handler, which returns the exit code:
@@ -19,6 +20,7 @@ from torchrl_maxconddiv.envs import ENV_NAMES
 from torchrl_maxconddiv.offline.collect import collect, collect_with_policy
 from torchrl_maxconddiv.offline.dataset import DatasetError
 from torchrl_maxconddiv.offline.learners import ALGOS, OfflineConfig
+from torchrl_maxconddiv.offline.minari_export import export_minari
 from torchrl_maxconddiv.offline.online import OnlineConfig, run_online
 from torchrl_maxconddiv.offline.run import run_offline
 from torchrl_maxconddiv.offline.table4 import table4
@@ -93,7 +95,8 @@ def _seeds(text: str) -> list[int]:
 
 
 def add_commands(commands: Any) -> None:
-    """Adds ``collect``, ``offline``, ``online`` and ``table4`` to ``commands``."""
+    """Adds ``collect``, ``export-minari``, ``offline``, ``online`` and
+    ``table4`` to ``commands``."""
     c = commands.add_parser(
         "collect",
         help="an explorer's every transition as a dataset (offline RL)",
@@ -117,6 +120,24 @@ def add_commands(commands: Any) -> None:
         metavar="RUN",
         help="collect with this run's trained policy instead of training",
     )
+
+    m = commands.add_parser(
+        "export-minari",
+        help="a dataset as a Minari dataset (MinariExperienceReplay reads it)",
+        description="Write --dataset as the Minari dataset --dataset-id under "
+        "--root (read it back with MINARI_DATASETS_PATH=ROOT: "
+        "minari.load_dataset(ID), or TorchRL's MinariExperienceReplay(ID, "
+        "batch_size, load_from_local_minari=True)); docs/offline.md.",
+    )
+    m.add_argument("--dataset", type=Path, required=True, metavar="DIR")
+    m.add_argument("--root", type=Path, required=True, metavar="ROOT")
+    m.add_argument(
+        "--dataset-id",
+        default=None,
+        metavar="ID",
+        help="Minari's name-v<version> (default <env>-<method>-seed<seed>-v0)",
+    )
+    m.add_argument("--overwrite", action="store_true")
 
     o = commands.add_parser(
         "offline",
@@ -240,6 +261,20 @@ def _collect(args: argparse.Namespace) -> int:
     return _handle("collect", run)
 
 
+def _export_minari(args: argparse.Namespace) -> int:
+    def run() -> int:
+        folder = export_minari(
+            args.dataset,
+            args.root,
+            dataset_id=args.dataset_id,
+            overwrite=args.overwrite,
+        )
+        print(f"wrote {folder} (Minari dataset {folder.relative_to(args.root)})")
+        return 0
+
+    return _handle("export-minari", run)
+
+
 def _offline(args: argparse.Namespace) -> int:
     def run() -> int:
         options: dict[str, Any] = {}
@@ -330,6 +365,7 @@ def _table4(args: argparse.Namespace) -> int:
 #: Command name -> handler ``(args) -> exit code``.
 COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "collect": _collect,
+    "export-minari": _export_minari,
     "offline": _offline,
     "online": _online,
     "table4": _table4,
