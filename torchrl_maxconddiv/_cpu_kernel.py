@@ -396,11 +396,13 @@ def _stale_flags(ms, sc, er, lo, hi, former, rtol, flags):
 
 @njit(cache=True, error_model="numpy", fastmath={"reassoc", "nsz"})
 def _plain_reward_sums(ms, sc, lo, hi, former, lin):
-    """Adds rows ``lo..hi-1``'s plain reward ratios to ``lin`` (F rows if
-    ``former``, else C rows; see the divergence in :func:`step_kernel`).
+    """Adds the plain reward ratios of rows ``lo..hi-1`` to ``lin`` (F rows
+    if ``former``, else C rows; see the divergence in :func:`step_kernel`):
+    each term whose sums are all on scale 0; the others are left to
+    :func:`_log_reward_terms`.
 
-    Vectorised (re-associated sums). Returns the number of sums not on scale 0
-    in these rows: if any, the caller takes its scalar path instead.
+    Vectorised (re-associated sums, a select per term). Returns the number of
+    terms left out.
     """
     own, other = (0, 1) if former else (1, 0)
     g = 0 if former else 2
@@ -409,13 +411,33 @@ def _plain_reward_sums(ms, sc, lo, hi, former, lin):
     n_log = 0
     for j in range(uintp(lo), uintp(hi)):
         a_own = ms[own, j]
-        s_own += ms[own + 2, j] / (a_own * a_own)
-        s_other += ms[other + 2, j] / (ms[other, j] * a_own)
-        for c in range(4):
-            n_log += 0 if sc[c, j] == 0.0 else 1
+        plain_own = sc[own, j] == 0.0 and sc[own + 2, j] == 0.0
+        plain_other = (
+            sc[own, j] == 0.0 and sc[other, j] == 0.0 and sc[other + 2, j] == 0.0
+        )
+        r_own = ms[own + 2, j] / (a_own * a_own)
+        r_other = ms[other + 2, j] / (ms[other, j] * a_own)
+        s_own += r_own if plain_own else 0.0
+        s_other += r_other if plain_other else 0.0
+        n_log += (0 if plain_own else 1) + (0 if plain_other else 1)
     lin[g] += s_own
     lin[g + 1] += s_other
     return n_log
+
+
+@njit(cache=True, error_model="numpy")
+def _log_reward_terms(ms, sc, lo, hi, g, logs, count):
+    """The reward terms of rows ``lo..hi-1`` (group ``g``: 0 F rows, 2 C
+    rows) that :func:`_plain_reward_sums` left out, as logs."""
+    own, other = (0, 1) if g == 0 else (1, 0)  # A of its part, the other
+    b_own, b_other = own + 2, other + 2
+    for j in range(uintp(lo), uintp(hi)):
+        if sc[own, j] != 0.0 or sc[b_own, j] != 0.0:
+            logs[g, count[g]] = _term(ms, sc, b_own, own, own, j)
+            count[g] += 1
+        if sc[own, j] != 0.0 or sc[other, j] != 0.0 or sc[b_other, j] != 0.0:
+            logs[g + 1, count[g + 1]] = _term(ms, sc, b_other, other, own, j)
+            count[g + 1] += 1
 
 
 @njit(cache=True, error_model="numpy", fastmath={"reassoc", "nsz", "nnan", "ninf"})
@@ -703,36 +725,17 @@ def _divergence(ms, sc, s1, L2, nf2, c_lo, scratch):
         n_log += _plain_reward_sums(ms, sc, lo, hi, True, lin)
     for lo, hi in _ranges(s1, c_lo, L2, width):
         n_log += _plain_reward_sums(ms, sc, lo, hi, False, lin)
-    if n_log:  # some sums on a log scale: term by term
-        lin[:] = 0.0
-        for a in range(nf2):
-            _row_terms(ms, sc, _slot(s1, a, width), 0, lin, logs, count)
-        for a in range(c_lo, L2):
-            _row_terms(ms, sc, _slot(s1, a, width), 2, lin, logs, count)
+    if n_log:  # some sums on a log scale: those terms one by one
+        for lo, hi in _ranges(s1, 0, nf2, width):
+            _log_reward_terms(ms, sc, lo, hi, 0, logs, count)
+        for lo, hi in _ranges(s1, c_lo, L2, width):
+            _log_reward_terms(ms, sc, lo, hi, 2, logs, count)
     for g in range(4):
         if lin[g] > 0.0:
             logs[g, count[g]] = math.log(lin[g])
             count[g] += 1
         total[g] = _lse(logs[g], 0, count[g])
     return (total[0] - total[1]) + (total[2] - total[3])
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _row_terms(ms, sc, j, g, lin, logs, count):
-    """Row ``j``'s two reward terms into group ``g`` (0: an F row, 2: a C
-    row) and ``g + 1``: plain ratios into ``lin``, the others as logs."""
-    own, other = (0, 1) if g == 0 else (1, 0)  # A of its part, the other
-    b_own, b_other = own + 2, other + 2
-    if sc[own, j] == 0.0 and sc[b_own, j] == 0.0:
-        lin[g] += ms[b_own, j] / ms[own, j] / ms[own, j]
-    else:
-        logs[g, count[g]] = _term(ms, sc, b_own, own, own, j)
-        count[g] += 1
-    if sc[own, j] == 0.0 and sc[other, j] == 0.0 and sc[b_other, j] == 0.0:
-        lin[g + 1] += ms[b_other, j] / ms[other, j] / ms[own, j]
-    else:
-        logs[g + 1, count[g + 1]] = _term(ms, sc, b_other, other, own, j)
-        count[g + 1] += 1
 
 
 @njit(cache=True, error_model="numpy")
