@@ -3,7 +3,8 @@
 # "overlap" (former = the oldest n - 1, current = all n) and "newest" (current =
 # the newest transition alone), each at seeds 0-2, 50,000 frames, a 10,000-step
 # evaluation, as results/compare/mountaincar's maxconddiv row ("halves").
-# Both splits run the exact O(tau^2 d) estimator (~200 frames/s here).
+# Both splits run on the O(tau d) CPU kernel (since commit f5a09a3; before it
+# they ran the exact O(tau^2 d) estimator, ~200 frames/s here).
 # Writes results/ablations/mountaincar-split-{overlap,newest}/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
