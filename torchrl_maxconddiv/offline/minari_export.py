@@ -103,7 +103,7 @@ def _spaces(meta: dict[str, Any], rows):
 
     obs = rows.get("observation")
     observation_space = gym.spaces.Box(
-        -np.inf, np.inf, tuple(obs.shape[1:]), dtype=np.dtype(str(obs.dtype)[6:])
+        -np.inf, np.inf, tuple(obs.shape[1:]), dtype=obs[:0].numpy().dtype
     )
     if env_facts(meta["env"]).discrete:
         return observation_space, gym.spaces.Discrete(rows.get("action").shape[-1])
