@@ -92,6 +92,7 @@ _TAYLOR = tuple(1.0 / math.factorial(k) for k in range(12, -1, -1))
 _LOG2E = 1.4426950408889634
 _LN2_HI = 0.6931471803691238  # fdlibm's split of ln 2: k * _LN2_HI is exact
 _LN2_LO = 1.9082149292705877e-10
+_ROUND = 1.5 * 2.0**52  # x + _ROUND rounds x to an integer, |x| < 2^51
 
 
 @njit(cache=True, error_model="numpy", fastmath={"contract"})
@@ -100,18 +101,25 @@ def _vexp(x, out, bits, lo, hi):
     (1.5 ulp).
 
     Cody-Waite reduction ``x = k ln 2 + r`` and a polynomial in ``r``;
-    ``2^k`` is built in the exponent bits of ``bits`` (int64 scratch).
+    ``2^k`` is built in the exponent bits of ``bits`` (int64 scratch). ``k``
+    is rounded by adding :data:`_ROUND` (its low mantissa bits then hold
+    ``k``), not by a float-to-int64 conversion, which AVX2 has no vector
+    instruction for: LLVM would convert lane by lane (2.2x slower,
+    ``results/benchmarks/vexp.json``).
     """
     scale = bits.view(np.float64)
     for i in range(uintp(lo), uintp(hi)):  # unsigned: no wraparound, vectorised
         v = max(x[i], EXP_MIN)
-        k = math.floor(v * _LOG2E + 0.5)
+        t = v * _LOG2E + _ROUND  # no re-association here: t - _ROUND is k
+        k = t - _ROUND
         r = (v - k * _LN2_HI) - k * _LN2_LO
         p = _TAYLOR[0]
         for c in _TAYLOR[1:]:
             p = p * r + c
-        bits[i] = (np.int64(k) + 1023) << 52
+        scale[i] = t
         out[i] = p
+    for i in range(uintp(lo), uintp(hi)):  # the low bits of t are k + 2^51
+        bits[i] = (bits[i] + 1023) << 52  # the high ones shift out
     for i in range(uintp(lo), uintp(hi)):
         out[i] = out[i] * scale[i] if x[i] > PLAIN_EXP_MIN else 0.0
 
