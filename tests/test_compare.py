@@ -15,6 +15,7 @@ from torchrl_maxconddiv.cli import main
 from torchrl_maxconddiv.experiments.compare import (
     bootstrap_interval,
     compare,
+    parse_method,
     run_folder,
 )
 from torchrl_maxconddiv.trainers import ConfigError, default_config, train
@@ -228,3 +229,86 @@ def test_a_registered_method_trains_and_compares(tmp_path):
     finally:
         REWARDS.pop("tiny_window")
         METHODS.remove("tiny_window")
+
+
+def test_variants_of_a_method_are_rows_of_one_comparison(tmp_path):
+    """``METHOD:KEY=VALUE`` runs the method with that option in its own
+    folder, beside the plain method, and is its own row of the summary."""
+    methods = ["maxconddiv", "maxconddiv:split=newest:frame_stack=2", "random"]
+    summary = compare("maze", methods, [0], tmp_path, options=TINY, progress=None)
+    variant = tmp_path / "runs" / "maxconddiv+split=newest+frame_stack=2-seed0"
+    assert run_folder(tmp_path, methods[1], 0) == variant
+    saved = {
+        label: json.loads((run_folder(tmp_path, label, 0) / "config.json").read_text())
+        for label in methods[:2]
+    }
+    plain, other = (saved[m]["config"] for m in methods[:2])
+    assert (plain["split"], plain["frame_stack"]) == ("halves", 1)
+    assert (other["split"], other["frame_stack"]) == ("newest", 2)
+    assert other["frames"] == plain["frames"] == TINY["frames"]  # shared options
+    assert summary["methods"] == methods
+    assert "minus_random" in summary["per_method"][methods[1]]["visited_cells"]
+    rewards = [
+        json.loads((run_folder(tmp_path, m, 0) / "metrics.json").read_text())[
+            "train_intrinsic_reward_last_batch"
+        ]
+        for m in methods[:2]
+    ]
+    assert rewards[0] != rewards[1]
+    assert f"| {methods[1]} |" in (tmp_path / "summary.md").read_text()
+
+
+def test_parse_method_types_the_values():
+    assert parse_method("maze", "rnd") == ("rnd", {})
+    method, overrides = parse_method("maze", "maxconddiv:hidden=32,16:sigma=0.5")
+    assert method == "maxconddiv"
+    assert overrides == {"hidden": (32, 16), "sigma": 0.5}
+    assert isinstance(overrides["sigma"], float)
+
+
+@pytest.mark.parametrize(
+    "label, match",
+    [
+        ("bogus", "unknown method 'bogus'; choose from maxconddiv"),
+        ("maxconddiv:split", "expected KEY=VALUE"),
+        ("maxconddiv:nope=1", "'nope' is not an option of 'maxconddiv'"),
+        ("maxconddiv:seed=1", "'seed' is set by compare"),
+        ("maxconddiv:tau=2:tau=3", "'tau' is given twice"),
+        ("maxconddiv:sigma=wide", "sigma must be of type float"),
+        ("maxconddiv:split=thirds", "split must be one of halves"),
+    ],
+)
+def test_a_bad_variant_fails_before_any_run(tmp_path, label, match):
+    with pytest.raises(ValueError, match=match):
+        compare("maze", ["random", label], [0], tmp_path, options=TINY)
+    assert not (tmp_path / "runs").exists()
+
+
+def test_a_run_of_another_budget_or_variant_is_never_mixed_in(two_by_two, tmp_path):
+    """A run folder already holding a run with other values of the options the
+    comparison sets (a finished one, or one to resume) is an error naming the
+    option, before any training."""
+    out, _, _ = two_by_two
+    for label in ("maxconddiv", "maxconddiv:split=newest"):
+        target = run_folder(tmp_path, label, 0)
+        target.mkdir(parents=True)
+        for name in ("config.json", "metrics.json"):
+            target.joinpath(name).write_bytes(
+                run_folder(out, "maxconddiv", 0).joinpath(name).read_bytes()
+            )
+    with pytest.raises(ValueError, match="frames=100, this comparison 150"):
+        compare("maze", ["maxconddiv"], [0], tmp_path, options=dict(TINY, frames=150))
+    with pytest.raises(ValueError, match="split='halves', this comparison 'newest'"):
+        compare("maze", ["maxconddiv:split=newest"], [0], tmp_path, options=TINY)
+    # the same options (and --quiet or not) read the finished run
+    quiet = dict(TINY, progress_every=100)
+    summary = compare("maze", ["maxconddiv"], [0], tmp_path, options=quiet)
+    assert summary["per_method"]["maxconddiv"]["visited_cells"]["values"]
+
+
+def test_cli_compare_variants(tmp_path, capsys):
+    argv = ["compare", "--env", "maze", "--methods", "random", "rnd:nope=1"]
+    assert main([*argv, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "--methods" in err and "'nope' is not an option of 'rnd'" in err
+    assert not (tmp_path / "runs").exists()

@@ -23,14 +23,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-import types
 import typing
 import warnings
 from pathlib import Path
-from typing import Any, Literal, get_args, get_origin, get_type_hints
-
-from omegaconf import OmegaConf
-from omegaconf.errors import OmegaConfBaseException
+from typing import Any
 
 from torchrl_maxconddiv.envs import ENV_NAMES, env_facts
 from torchrl_maxconddiv.evaluation import TASK_METRICS
@@ -49,7 +45,7 @@ from torchrl_maxconddiv.trainers import (
     train,
 )
 from torchrl_maxconddiv.trainers.collectors import CollectorWorkerError
-from torchrl_maxconddiv.trainers.config import COLLECTORS, LOGGERS
+from torchrl_maxconddiv.trainers.config import COLLECTORS, LOGGERS, parse_field
 from torchrl_maxconddiv.trainers.evaluate import EVAL_SEED_OFFSET
 from torchrl_maxconddiv.trainers.plots import (
     plot_kde,
@@ -250,7 +246,13 @@ def _parser() -> _Parser:
     )
     compare_p.add_argument("--env", choices=ENV_NAMES, required=True)
     compare_p.add_argument(
-        "--methods", nargs="+", choices=METHODS, required=True, metavar="METHOD"
+        "--methods",
+        nargs="+",
+        required=True,
+        metavar="METHOD",
+        help=f"methods ({', '.join(METHODS)}), or variants of one: "
+        "METHOD:KEY=VALUE[:KEY=VALUE...] (e.g. maxconddiv:split=newest; runs "
+        "in DIR/runs/<METHOD+KEY=VALUE...>-seed<S>), each a row of the summary",
     )
     _add_run_options(compare_p, "for every run that has it", eval_every=True)
 
@@ -438,49 +440,6 @@ def _fail(command: str, message: str) -> typing.NoReturn:
     raise UsageError(f"{PROG} {command}: error: {message}")
 
 
-def _describe(hint: Any) -> str:
-    """What a value of a field of type ``hint`` must be, for error lines."""
-    options = (
-        [a for a in get_args(hint) if a is not type(None)]
-        if _is_union(hint)
-        else [hint]
-    )
-    kind = options[0]
-    if get_origin(kind) is Literal:
-        return f"must be one of {', '.join(get_args(kind))}"
-    if get_origin(kind) is tuple:
-        return "must be integers separated by commas"
-    if kind is bool:
-        return "must be true or false"
-    return f"must be of type {getattr(kind, '__name__', kind)}"
-
-
-def _parse_value(cls: type, field: str, text: str) -> Any:
-    """``text`` as a value of the config field ``field`` (OmegaConf's typed merge).
-
-    ``none`` / ``null`` give ``None`` where the field allows it; a tuple field
-    takes comma-separated values (``hidden=32,32``).
-    """
-    hint = get_type_hints(cls)[field]
-    if text.lower() in ("none", "null"):
-        text = "null"
-    elif get_origin(hint) is tuple and not text.startswith("["):
-        text = f"[{text}]"
-    if get_origin(hint) is not tuple and text.startswith("["):
-        raise ValueError(_describe(hint))
-    schema = OmegaConf.structured(cls)
-    try:
-        merged = OmegaConf.merge(schema, OmegaConf.from_dotlist([f"{field}={text}"]))
-        value = merged[field]
-    except OmegaConfBaseException:
-        raise ValueError(_describe(hint)) from None
-    return tuple(value) if get_origin(hint) is tuple else value
-
-
-def _is_union(hint: Any) -> bool:
-    return get_origin(hint) in (typing.Union, types.UnionType)
-
-
 def _explicit(args: argparse.Namespace) -> dict[str, Any]:
     """The config fields given on the command line (its own options only)."""
     values = {
@@ -517,7 +476,7 @@ def _overrides(cls: type, pairs: list[str]) -> dict[str, Any]:
         if key in _OPTIONS:
             _fail("train", f"argument --set: use {_OPTIONS[key]} for {key!r}")
         try:
-            out[key] = _parse_value(cls, key, text.strip())
+            out[key] = parse_field(cls, key, text.strip())
         except ValueError as exc:
             _fail("train", f"argument --set {key}: {exc}, got {text!r}")
     return out
@@ -608,7 +567,7 @@ def _run_options(
         if key in reserved:
             _fail(command, f"argument --set: {key!r} is what {command} varies")
         try:
-            options[key] = _parse_value(owners[0], key, text.strip())
+            options[key] = parse_field(owners[0], key, text.strip())
         except ValueError as exc:
             _fail(command, f"argument --set {key}: {exc}, got {text!r}")
     return options
@@ -634,7 +593,11 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def _compare(args: argparse.Namespace) -> int:
-    options = _run_options("compare", args, args.methods)
+    try:
+        methods = [compare.parse_method(args.env, label)[0] for label in args.methods]
+    except ValueError as exc:
+        _fail("compare", f"argument --{exc}")
+    options = _run_options("compare", args, methods)
     return _run_experiment(
         "compare",
         lambda progress: compare.compare(

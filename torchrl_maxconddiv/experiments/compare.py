@@ -48,12 +48,14 @@ import numpy as np
 from torchrl_maxconddiv.envs import env_facts
 from torchrl_maxconddiv.evaluation import TASK_METRICS
 from torchrl_maxconddiv.trainers import (
+    METHODS,
     ConfigError,
     RunFolder,
     config_class,
     default_config,
     train,
 )
+from torchrl_maxconddiv.trainers.config import parse_field
 from torchrl_maxconddiv.trainers.logs import read_scalars
 from torchrl_maxconddiv.trainers.plots import plot_method_curves, plot_method_visits
 from torchrl_maxconddiv.trainers.run_folder import (
@@ -62,7 +64,7 @@ from torchrl_maxconddiv.trainers.run_folder import (
     load_episodes,
 )
 
-__all__ = ["METRICS", "bootstrap_interval", "compare", "summarize"]
+__all__ = ["METRICS", "bootstrap_interval", "compare", "parse_method", "summarize"]
 
 #: Metrics summarised for every env, then each task's own.
 METRICS = (
@@ -77,8 +79,76 @@ METRICS = (
 
 
 def run_folder(out: str | os.PathLike, method: str, seed: int) -> Path:
-    """Where ``compare`` puts the run of ``method`` at ``seed``."""
-    return Path(out) / "runs" / f"{method}-seed{seed}"
+    """Where ``compare`` puts the run of ``method`` (a method or a variant
+    label, see :func:`parse_method`) at ``seed``: ``runs/<label>-seed<seed>``,
+    the label's ``:`` written ``+`` (``maxconddiv+split=newest-seed0``)."""
+    return Path(out) / "runs" / f"{method.replace(':', '+')}-seed{seed}"
+
+
+def parse_method(env: str, label: str) -> tuple[str, dict[str, Any]]:
+    """The method and the options of a ``compare`` method label.
+
+    A label is a method name (:data:`~torchrl_maxconddiv.trainers.METHODS`)
+    or a variant of one, ``METHOD:KEY=VALUE[:KEY=VALUE...]``: the method with
+    those config fields (parsed as the field's type, as ``--set`` does) over
+    the comparison's options, so that one folder can hold, say, both splits
+    of MaxCondDiv beside the baselines (``maxconddiv:split=newest``).
+
+    Raises ``ValueError`` naming the label, the unknown method (with the
+    choices) or the field.
+    """
+    method, *pairs = label.split(":")
+    if method not in METHODS:
+        raise ValueError(
+            f"methods: {label!r}: unknown method {method!r}; choose from "
+            f"{', '.join(METHODS)}."
+        )
+    cls = config_class(env, method)
+    names = {f.name for f in dataclasses.fields(cls)}
+    overrides: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"methods: {label!r}: expected KEY=VALUE, got {pair!r}.")
+        if key in ("env", "method", "seed"):
+            raise ValueError(f"methods: {label!r}: {key!r} is set by compare itself.")
+        if key not in names:
+            raise ValueError(
+                f"methods: {label!r}: {key!r} is not an option of {method!r} on {env}."
+            )
+        if key in overrides:
+            raise ValueError(f"methods: {label!r}: {key!r} is given twice.")
+        try:
+            overrides[key] = parse_field(cls, key, text)
+        except ValueError as exc:
+            message = f"methods: {label!r}: {key} {exc}, got {text!r}."
+            raise ValueError(message) from None
+    return method, overrides
+
+
+#: Options that do not change what a run computes.
+_NOT_CHECKED = ("progress_every",)
+
+
+def _as_json(value: Any) -> Any:
+    return json.loads(json.dumps(value))
+
+
+def _check_same_run(folder: Path, config: Any, keys: Sequence[str]) -> None:
+    """Raises ``ValueError`` if the run in ``folder`` (finished, or with a
+    checkpoint to resume from) has another value than ``config`` for one of
+    ``keys`` (the options the comparison sets): a run of another budget or
+    variant is never mixed in."""
+    saved = RunFolder(folder).read_config().get("config", {})
+    for key in keys:
+        if key in _NOT_CHECKED:
+            continue
+        wanted = _as_json(getattr(config, key))
+        if key in saved and saved[key] != wanted:
+            raise ValueError(
+                f"{folder}: the run there has {key}={saved[key]!r}, this comparison "
+                f"{wanted!r}; use another --out or remove the run."
+            )
 
 
 def compare(
@@ -95,7 +165,9 @@ def compare(
     Args:
         env (str): an env name of :func:`~torchrl_maxconddiv.envs.make_env`.
         methods (sequence of str): ``--method`` names
-            (:data:`~torchrl_maxconddiv.trainers.METHODS`).
+            (:data:`~torchrl_maxconddiv.trainers.METHODS`) or variants of
+            them, ``METHOD:KEY=VALUE[:KEY=VALUE...]`` (:func:`parse_method`),
+            each its own row of the summary.
         seeds (sequence of int): the seeds, the same for every method.
         out (path): the comparison folder (``runs/``, the summaries).
 
@@ -119,29 +191,38 @@ def compare(
     for key in ("env", "method", "seed"):
         if key in options:
             raise ValueError(f"options: {key!r} is set by compare itself.")
-    classes = {method: config_class(env, method) for method in methods}
+    variants = {label: parse_method(env, label) for label in methods}
+    classes = {label: config_class(env, m) for label, (m, _) in variants.items()}
     fields = {m: {f.name for f in dataclasses.fields(c)} for m, c in classes.items()}
     for key in options:
         if not any(key in names for names in fields.values()):
             raise ConfigError(key, "is not an option of any compared method.")
-    configs = {  # each gets the options it has (the random baseline: no DQN's)
-        (method, seed): default_config(
-            env,
-            method,
-            seed=seed,
-            **{k: v for k, v in options.items() if k in fields[method]},
-        )
-        for method in methods
-        for seed in seeds
-    }
-    for config in configs.values():
-        config.check()  # every config is valid before the first run starts
+    configs, keys = {}, {}
+    for label, (method, overrides) in variants.items():
+        # each gets the options it has (the random baseline: no DQN's), then
+        # its variant's own
+        own = {k: v for k, v in options.items() if k in fields[label]} | overrides
+        keys[label] = list(own)
+        for seed in seeds:
+            configs[label, seed] = default_config(env, method, seed=seed, **own)
+    for (label, _), config in configs.items():  # all valid before the first run
+        try:
+            config.check()
+        except ConfigError as exc:
+            if exc.field not in variants[label][1]:
+                raise
+            message = f"methods: {label!r}: {exc.field} {exc.reason}"
+            raise ValueError(message) from None
+    for (label, seed), config in configs.items():
+        run = RunFolder(run_folder(out, label, seed))
+        if run.is_finished() or run.latest_checkpoint() is not None:
+            _check_same_run(run.path, config, keys[label])
     say = progress or (lambda line: None)
     total = len(configs)
-    for i, ((method, seed), config) in enumerate(configs.items(), 1):
-        folder = run_folder(out, method, seed)
+    for i, ((label, seed), config) in enumerate(configs.items(), 1):
+        folder = run_folder(out, label, seed)
         run = RunFolder(folder)
-        tag = f"[{i}/{total}] {method} seed {seed}"
+        tag = f"[{i}/{total}] {label} seed {seed}"
         if run.is_finished():
             say(f"{tag}: finished, read from {folder}")
             continue

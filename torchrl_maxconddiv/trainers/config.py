@@ -10,11 +10,15 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import math
+import types
+import typing
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, get_args, get_origin, get_type_hints
 
 import numpy as np
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from torchrl_maxconddiv.envs import ENV_NAMES, env_facts, paper_ccsd
 from torchrl_maxconddiv.window import SPLITS
@@ -32,6 +36,7 @@ __all__ = [
     "check_choice",
     "check_collector",
     "check_config",
+    "parse_field",
     "check_int",
     "check_mixture_budget",
     "check_number",
@@ -471,3 +476,47 @@ def batch_frames(per_batch: int, config: RunConfig) -> int:
     """``per_batch`` capped at the budget, as a multiple of ``num_envs``."""
     budget = math.ceil(config.frames / config.num_envs) * config.num_envs
     return min(per_batch, budget)
+
+
+def _describe(hint: Any) -> str:
+    """What a value of a field of type ``hint`` must be, for error lines."""
+    options = (
+        [a for a in get_args(hint) if a is not type(None)]
+        if _is_union(hint)
+        else [hint]
+    )
+    kind = options[0]
+    if get_origin(kind) is Literal:
+        return f"must be one of {', '.join(get_args(kind))}"
+    if get_origin(kind) is tuple:
+        return "must be integers separated by commas"
+    if kind is bool:
+        return "must be true or false"
+    return f"must be of type {getattr(kind, '__name__', kind)}"
+
+
+def parse_field(cls: type, field: str, text: str) -> Any:
+    """``text`` as a value of the config field ``field`` of the config class
+    ``cls`` (OmegaConf's typed merge); ``ValueError`` saying what it must be.
+
+    ``none`` / ``null`` give ``None`` where the field allows it; a tuple field
+    takes comma-separated values (``hidden=32,32``).
+    """
+    hint = get_type_hints(cls)[field]
+    if text.lower() in ("none", "null"):
+        text = "null"
+    elif get_origin(hint) is tuple and not text.startswith("["):
+        text = f"[{text}]"
+    if get_origin(hint) is not tuple and text.startswith("["):
+        raise ValueError(_describe(hint))
+    schema = OmegaConf.structured(cls)
+    try:
+        merged = OmegaConf.merge(schema, OmegaConf.from_dotlist([f"{field}={text}"]))
+        value = merged[field]
+    except OmegaConfBaseException:
+        raise ValueError(_describe(hint)) from None
+    return tuple(value) if get_origin(hint) is tuple else value
+
+
+def _is_union(hint: Any) -> bool:
+    return get_origin(hint) in (typing.Union, types.UnionType)
