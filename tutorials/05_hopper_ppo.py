@@ -177,10 +177,11 @@ plt.show()
 # 252,000 frames per run, a quarter of the paper's 1,000,000) MaxCondDiv's
 # policy visited more of Hopper's grid than random at every seed: 52.7 cells
 # (76 / 32 / 50) against 19.7 (16 / 18 / 25), entropy 2.95 against 1.64
-# ([results](../../results.md)). `bash scripts/compare_mujoco.sh hopper`
-# runs this tutorial's comparison at its full size (random, MaxCondDiv,
-# MSEE, RND and ICM, seeds 0-2, 100,000 frames each, into
-# `results/compare/hopper/`).
+# ([results](../../results.md)). `OUT=results/compare/hopper-100k bash
+# scripts/compare_mujoco.sh hopper` runs this tutorial's comparison at its
+# full size (random, MaxCondDiv, MSEE, RND and ICM, seeds 0-2, 100,000 frames
+# each, into that folder; `results/compare/hopper/` holds the paper's PPO at
+# 250,000 frames).
 #
 # ## What to read next
 #
