@@ -841,10 +841,13 @@ def _ts_rebuild(win, s1, L2, nf2, x_dim, cx, cy, scratch, ts, n):
             slot = _slot(first, o - 1 - r, width)
             for k in range(win.shape[0]):
                 queries[r, k] = win[k, slot]
-        _log_rows(win, queries, s1, L2, x_dim, cx, cy, sq, log_k, log_kl, nq)
+        # Column q's suffixes are read only by rows older than it (ages <
+        # nf2 + q: the former rows, and block columns that will have moved
+        # while q has not), so each column is swept and folded over those.
+        _log_rows(win, queries, s1, nf2 + o - 1, x_dim, cx, cy, sq, log_k, log_kl, nq)
         for r in range(nq):
             q = o - 1 - r
-            for lo, hi in _ranges(s1, 0, L2, width):
+            for lo, hi in _ranges(s1, 0, nf2 + q, width):
                 _fold(
                     suf_km[q + 1], suf_kc[q + 1], log_k[r], suf_km[q], suf_kc[q],
                     lo, hi, sq[0], sq[1], bits,
