@@ -33,6 +33,7 @@ __all__ = [
     "layout_to_text",
     "make_loop_walls",
     "make_maze_walls",
+    "shortest_path_length",
 ]
 
 MAZE_SIZE = 20
@@ -187,6 +188,47 @@ def make_loop_walls(
     for row, col in candidates[:removed]:
         out[row, col] = False
     return out
+
+
+def shortest_path_length(
+    walls: np.ndarray,
+    start: tuple[int, int] = START,
+    goal: tuple[int, int] | None = None,
+) -> int:
+    """The fewest moves (:data:`MOVES`) from ``start`` to ``goal`` (default the
+    far corner) through the free cells of ``walls``: a breadth-first search.
+
+    Raises ``ValueError`` if ``start`` or ``goal`` is a wall or off the grid, or
+    if ``goal`` cannot be reached.
+
+    Examples:
+        >>> shortest_path_length(np.zeros((20, 20), dtype=bool))  # 19 + 19
+        38
+    """
+    size = walls.shape[0]
+    goal = (size - 1, size - 1) if goal is None else goal
+    for name, (row, col) in (("start", start), ("goal", goal)):
+        if not (0 <= row < size and 0 <= col < size) or walls[row, col]:
+            raise ValueError(f"{name} {(row, col)} is not a free cell of the grid.")
+    distance = {tuple(start): 0}
+    frontier = [tuple(start)]
+    while frontier:
+        following = []
+        for row, col in frontier:
+            if (row, col) == tuple(goal):
+                return distance[(row, col)]
+            for d_row, d_col in MOVES:
+                cell = (row + d_row, col + d_col)
+                if (
+                    0 <= cell[0] < size
+                    and 0 <= cell[1] < size
+                    and not walls[cell]
+                    and cell not in distance
+                ):
+                    distance[cell] = distance[(row, col)] + 1
+                    following.append(cell)
+        frontier = following
+    raise ValueError(f"goal {tuple(goal)} cannot be reached from start {tuple(start)}.")
 
 
 MAZE_WALLS = make_maze_walls()

@@ -64,13 +64,14 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import torch
 import torchrl
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorDictReplayBuffer, TensorStorage
 
 from torchrl_maxconddiv.envs import env_facts
-from torchrl_maxconddiv.envs.maze import GOAL
+from torchrl_maxconddiv.envs.maze import GOAL, LAYOUT_WALLS, START, shortest_path_length
 from torchrl_maxconddiv.trainers.run_folder import write_json
 
 __all__ = [
@@ -82,6 +83,7 @@ __all__ = [
     "episode_ids",
     "load_dataset",
     "load_transitions",
+    "optimal_task_return",
     "publish",
     "read_metadata",
     "staging_folder",
@@ -138,6 +140,31 @@ def task_reward(
         at_goal = (next_observation == goal).all(-1, keepdim=True)
         return at_goal.to(torch.float32)
     return env_reward.to(torch.float32)
+
+
+def optimal_task_return(env: str) -> float | None:
+    """The best task return of one evaluation episode on a grid world, exactly;
+    ``None`` on the other envs (no closed form).
+
+    The task reward counts the steps that end on the goal, an episode lasts
+    the env's time limit ``H`` (1,000) and the goal is a dead end where a move
+    into the border leaves the agent in place, so the best policy walks a
+    shortest path (``L`` moves,
+    :func:`~torchrl_maxconddiv.envs.maze.shortest_path_length`) and stays:
+    ``H - L + 1``.
+
+    Examples:
+        >>> optimal_task_return("open_grid")  # 1000 - 38 + 1
+        963.0
+        >>> optimal_task_return("mountaincar") is None
+        True
+    """
+    facts = env_facts(env)
+    if not facts.grid_cells:
+        return None
+    horizon = gym.spec(facts.env_id).max_episode_steps
+    length = shortest_path_length(LAYOUT_WALLS[facts.layout], START, GOAL)
+    return float(horizon - length + 1)
 
 
 def transitions_of(

@@ -98,7 +98,8 @@ def evaluate_return(
 
 
 def normalized(score: float, reference: Mapping[str, float] | None) -> float | None:
-    """``(score - random) / (online - random)``; ``None`` without a reference.
+    """``(score - random) / (online - random)``; ``None`` without a reference,
+    ``nan`` where the online score is no better than random's.
 
     Examples:
         >>> normalized(-300.0, {"online": -100.0, "random": -500.0})
@@ -107,7 +108,7 @@ def normalized(score: float, reference: Mapping[str, float] | None) -> float | N
     if not reference:
         return None
     span = reference["online"] - reference["random"]
-    if span == 0:
+    if not span > 0:
         return float("nan")
     return (score - reference["random"]) / span
 

@@ -34,10 +34,14 @@ from typing import Any
 from torchrl_maxconddiv.envs import ENV_NAMES, env_facts
 from torchrl_maxconddiv.experiments.compare import bootstrap_interval
 from torchrl_maxconddiv.offline.collect import collect
-from torchrl_maxconddiv.offline.dataset import DatasetError, read_metadata
+from torchrl_maxconddiv.offline.dataset import (
+    DatasetError,
+    optimal_task_return,
+    read_metadata,
+)
 from torchrl_maxconddiv.offline.learners import ALGOS, OfflineConfig
 from torchrl_maxconddiv.offline.online import OnlineConfig, run_online
-from torchrl_maxconddiv.offline.run import run_offline
+from torchrl_maxconddiv.offline.run import normalized, run_offline
 from torchrl_maxconddiv.trainers.config import METHODS, ConfigError
 from torchrl_maxconddiv.trainers.run_folder import atomic_write, write_json
 
@@ -203,6 +207,8 @@ def summarize_table4(
     rows = []
     for env in envs:
         online = _read_json(out / env / "online" / "metrics.json")
+        random = online["random_score"]
+        optimal = optimal_task_return(env)
         for algo in _algos_for(env, algos):
             for method in methods:
                 runs = [
@@ -210,9 +216,19 @@ def summarize_table4(
                     for s in seeds
                 ]
                 scores = [r["normalized_score"] for r in runs]
-                finite = [s for s in scores if s is not None and math.isfinite(s)]
-                mean = sum(finite) / len(finite) if finite else math.nan
-                low, high = bootstrap_interval(finite) if finite else (math.nan,) * 2
+                mean, low, high = _mean_interval(scores)
+                raw = [r["score"] for r in runs]
+                by_optimal = (
+                    [
+                        normalized(score, {"online": optimal, "random": random})
+                        for score in raw
+                    ]
+                    if optimal is not None
+                    else None
+                )
+                opt_mean, opt_low, opt_high = (
+                    (None,) * 3 if by_optimal is None else _mean_interval(by_optimal)
+                )
                 rows.append(
                     {
                         "env": env,
@@ -220,15 +236,20 @@ def summarize_table4(
                         "method": method,
                         "seeds": list(seeds),
                         "normalized_scores": scores,
-                        "raw_scores": [r["score"] for r in runs],
+                        "raw_scores": raw,
                         "mean": mean,
                         "ci_low": low,
                         "ci_high": high,
+                        "optimal_normalized_scores": by_optimal,
+                        "optimal_mean": opt_mean,
+                        "optimal_ci_low": opt_low,
+                        "optimal_ci_high": opt_high,
                         "paper": PAPER_TABLE4.get(env, {}).get(method)
                         if algo == "cql"
                         else None,
                         "online_score": online["score"],
-                        "random_score": online["random_score"],
+                        "random_score": random,
+                        "optimal_score": optimal,
                         "online_budget": online["budget"],
                         "dataset_frames": runs[0]["dataset_frames"],
                         "offline_steps": runs[0]["steps"],
@@ -239,6 +260,16 @@ def summarize_table4(
     _write(out / "table4.csv", _csv(rows))
     _write(out / "table4.md", _markdown(rows))
     return table
+
+
+def _mean_interval(scores: Sequence[float | None]) -> tuple[float, float, float]:
+    """The mean of the finite ``scores`` and its bootstrap 95 % interval
+    (``nan`` for none)."""
+    finite = [s for s in scores if s is not None and math.isfinite(s)]
+    if not finite:
+        return math.nan, math.nan, math.nan
+    low, high = bootstrap_interval(finite)
+    return sum(finite) / len(finite), low, high
 
 
 def _write(path: Path, text: str) -> None:
@@ -253,8 +284,12 @@ _CSV_KEYS = (
     "ci_low",
     "ci_high",
     "paper",
+    "optimal_mean",
+    "optimal_ci_low",
+    "optimal_ci_high",
     "online_score",
     "random_score",
+    "optimal_score",
     "dataset_frames",
     "offline_steps",
 )
@@ -279,19 +314,29 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
         "# Table 4 (ExORL protocol)",
         "",
         "Normalised final score `(score - random) / (online - random)`: mean "
-        "over seeds [bootstrap 95 % interval]; the paper's CQL number beside it.",
+        "over seeds [bootstrap 95 % interval]; the paper's CQL number beside it. "
+        "On the grid worlds also `(score - random) / (optimal - random)`, "
+        "`optimal` the exact best return (a shortest path, then staying on the "
+        "goal); `nan` where the reference scores no better than random.",
         "",
-        "| env | algo | method | ours | paper | seeds | online | random "
-        "| frames | steps |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| env | algo | method | ours | paper | ours / optimal | seeds | online "
+        "| random | optimal | frames | steps |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         ours = f"{_fmt(r['mean'])} [{_fmt(r['ci_low'])}, {_fmt(r['ci_high'])}]"
+        by_optimal = (
+            f"{_fmt(r['optimal_mean'])} [{_fmt(r['optimal_ci_low'])}, "
+            f"{_fmt(r['optimal_ci_high'])}]"
+            if r["optimal_score"] is not None
+            else "–"
+        )
+        optimal = "–" if r["optimal_score"] is None else f"{r['optimal_score']:.4g}"
         lines.append(
             f"| {r['env']} | {r['algo']} | {r['method']} | {ours} | "
-            f"{_fmt(r['paper'])} | {len(r['seeds'])} | {r['online_score']:.4g} | "
-            f"{r['random_score']:.4g} | {r['dataset_frames']} | "
-            f"{r['offline_steps']} |"
+            f"{_fmt(r['paper'])} | {by_optimal} | {len(r['seeds'])} | "
+            f"{r['online_score']:.4g} | {r['random_score']:.4g} | {optimal} | "
+            f"{r['dataset_frames']} | {r['offline_steps']} |"
         )
     budgets = sorted({f"{r['env']}: {r['online_budget']}" for r in rows})
     lines += ["", "Online reference budgets:", ""]

@@ -1,0 +1,157 @@
+"""The exact best task return of the grid worlds (Table 4's reference where
+the online agent never reaches the goal) and its place in the table."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from torchrl_maxconddiv.envs import LAYOUT_WALLS, MAZE_WALLS
+from torchrl_maxconddiv.envs.maze import GOAL, MOVES, START, shortest_path_length
+from torchrl_maxconddiv.offline import evaluate_return, optimal_task_return
+from torchrl_maxconddiv.offline.run import normalized
+from torchrl_maxconddiv.offline.table4 import summarize_table4
+
+
+def relaxed_distances(walls: np.ndarray, source: tuple[int, int]) -> np.ndarray:
+    """Moves from ``source`` to every cell by Bellman-Ford relaxation until
+    nothing changes (``inf``: a wall or unreachable): the plain formula
+    ``d(c) = min(d(c), d(c') + 1)`` over the free neighbours ``c'``."""
+    size = walls.shape[0]
+    dist = np.full(walls.shape, np.inf)
+    dist[source] = 0.0
+    changed = True
+    while changed:
+        changed = False
+        for row in range(size):
+            for col in range(size):
+                if walls[row, col]:
+                    continue
+                for d_row, d_col in MOVES:
+                    r, c = row + d_row, col + d_col
+                    if (
+                        0 <= r < size
+                        and 0 <= c < size
+                        and dist[r, c] + 1 < dist[row, col]
+                    ):
+                        dist[row, col] = dist[r, c] + 1
+                        changed = True
+    return dist
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    size=st.integers(2, 7),
+    density=st.floats(0.0, 0.6),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_shortest_path_length_is_the_relaxed_distance(size, density, seed):
+    rng = np.random.default_rng(seed)
+    walls = rng.random((size, size)) < density
+    free = np.argwhere(~walls)
+    if len(free) < 2:
+        return
+    i, j = rng.choice(len(free), 2, replace=False)
+    start, goal = tuple(int(v) for v in free[i]), tuple(int(v) for v in free[j])
+    expected = relaxed_distances(walls, start)[goal]
+    if math.isinf(expected):
+        with pytest.raises(ValueError, match="cannot be reached"):
+            shortest_path_length(walls, start, goal)
+    else:
+        assert shortest_path_length(walls, start, goal) == expected
+
+
+@pytest.mark.parametrize("layout", ["maze", "loops", "open"])
+def test_layouts_match_the_relaxed_distance(layout):
+    walls = LAYOUT_WALLS[layout]
+    assert shortest_path_length(walls) == relaxed_distances(walls, START)[GOAL]
+
+
+def test_walls_and_off_grid_cells_are_named():
+    with pytest.raises(ValueError, match="start"):
+        shortest_path_length(MAZE_WALLS, (1, 1))  # a wall
+    with pytest.raises(ValueError, match="goal"):
+        shortest_path_length(MAZE_WALLS, START, (20, 0))
+
+
+class ToGoal:
+    """The greedy descent of the test's own distance to the goal, then staying
+    (a move off the grid); one-hot actions, as the env takes them."""
+
+    def __init__(self, walls):
+        self.dist = relaxed_distances(walls, GOAL)
+
+    def __call__(self, td):
+        obs = td.get("observation").round().long().tolist()
+        row, col = obs
+        size = self.dist.shape[0]
+        best, action = self.dist[row, col], 1  # on the goal: down, off the grid
+        for a, (d_row, d_col) in enumerate(MOVES):
+            r, c = row + d_row, col + d_col
+            if 0 <= r < size and 0 <= c < size and self.dist[r, c] < best:
+                best, action = self.dist[r, c], a
+        td.set("action", torch.nn.functional.one_hot(torch.tensor(action), 4))
+        return td
+
+
+@pytest.mark.parametrize("env", ["maze", "open_grid"])
+def test_the_optimal_return_is_what_a_shortest_path_scores(env):
+    layout = {"maze": "maze", "open_grid": "open"}[env]
+    walls = LAYOUT_WALLS[layout]
+    returns = evaluate_return(env, ToGoal(walls), 1, seed=0)
+    assert returns == [optimal_task_return(env)]
+    # one step short of the goal's distance scores one less: the formula's + 1
+    assert optimal_task_return(env) == 1000 - relaxed_distances(walls, START)[GOAL] + 1
+
+
+def test_no_optimal_return_off_the_grid_worlds():
+    assert optimal_task_return("mountaincar") is None
+    assert optimal_task_return("hopper") is None
+
+
+def test_a_reference_no_better_than_random_normalises_to_nan():
+    assert math.isnan(normalized(5.0, {"online": 0.0, "random": 0.0}))
+    assert math.isnan(normalized(5.0, {"online": -1.0, "random": 0.0}))
+    assert normalized(3.0, {"online": 4.0, "random": 1.0}) == pytest.approx(2 / 3)
+
+
+def _write(path, payload):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload))
+
+
+def test_the_table_normalises_grid_worlds_by_the_optimal_return(tmp_path):
+    rng = np.random.default_rng()
+    random_score = float(rng.uniform(0, 5))
+    _write(
+        tmp_path / "maze" / "online" / "metrics.json",
+        {"score": random_score, "random_score": random_score, "budget": "b"},
+    )
+    raw = rng.uniform(0, 800, size=3).tolist()
+    for seed, score in enumerate(raw):
+        _write(
+            tmp_path / "maze" / f"rnd-seed{seed}" / "cql" / "metrics.json",
+            {
+                "score": score,
+                "normalized_score": math.nan,
+                "dataset_frames": 100,
+                "steps": 10,
+            },
+        )
+    table = summarize_table4(tmp_path, ["maze"], ["rnd"], [0, 1, 2], ["cql"])
+    (row,) = table["rows"]
+    optimal = 1000.0 - 138.0 + 1.0  # the maze's shortest path: 138 moves
+    expected = [(s - random_score) / (optimal - random_score) for s in raw]
+    assert row["optimal_score"] == optimal
+    assert row["optimal_normalized_scores"] == pytest.approx(expected, rel=1e-12)
+    assert row["optimal_mean"] == pytest.approx(sum(expected) / 3, rel=1e-12)
+    assert row["optimal_ci_low"] <= row["optimal_mean"] <= row["optimal_ci_high"]
+    assert math.isnan(row["mean"])  # the online reference equals random
+    markdown = (tmp_path / "table4.md").read_text()
+    assert f"{row['optimal_mean']:.3f} [" in markdown and "| 863 |" in markdown
