@@ -344,6 +344,12 @@ def test_smoke_table4_runs_and_continues(tmp_path, capsys):
     assert main(args) == 0  # finished parts are read, not run again
     again = tmp_path / "mountaincar" / "random-seed0" / "cql" / "metrics.json"
     assert again.stat().st_mtime_ns == stamp.st_mtime_ns
+    summary = args[: args.index("--seeds")] + ["--seeds", "0,1", "--frames", "300"]
+    summary += ["--steps", "10", "--out", str(tmp_path), "--summarize"]
+    assert main(summary) == 0  # seed 1 never ran: the rows of seed 0
+    assert "| mountaincar | cql | random |" in capsys.readouterr().out
+    assert json.loads((tmp_path / "table4.json").read_text())["finished_only"]
+    assert again.stat().st_mtime_ns == stamp.st_mtime_ns
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):

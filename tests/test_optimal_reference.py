@@ -155,3 +155,40 @@ def test_the_table_normalises_grid_worlds_by_the_optimal_return(tmp_path):
     assert math.isnan(row["mean"])  # the online reference equals random
     markdown = (tmp_path / "table4.md").read_text()
     assert f"{row['optimal_mean']:.3f} [" in markdown and "| 863 |" in markdown
+
+
+def test_a_partial_table_uses_the_finished_seeds(tmp_path, capsys):
+    rng = np.random.default_rng()
+    online, random_score = float(rng.uniform(-200, -100)), -500.0
+    _write(
+        tmp_path / "mountaincar" / "online" / "metrics.json",
+        {"score": online, "random_score": random_score, "budget": "b"},
+    )
+    raw = {0: float(rng.uniform(-500, -100)), 2: float(rng.uniform(-500, -100))}
+    for seed, score in raw.items():
+        _write(
+            tmp_path / "mountaincar" / f"icm-seed{seed}" / "cql" / "metrics.json",
+            {
+                "score": score,
+                "normalized_score": normalized(
+                    score, {"online": online, "random": random_score}
+                ),
+                "dataset_frames": 100,
+                "steps": 10,
+            },
+        )
+    (tmp_path / "mountaincar" / "icm-seed1" / "cql").mkdir(parents=True)  # running
+    envs, methods = ["mountaincar", "maze"], ["icm", "rnd"]  # maze: not started
+    with pytest.raises(FileNotFoundError):
+        summarize_table4(tmp_path, envs, methods, [0, 1, 2], ["cql"])
+    table = summarize_table4(
+        tmp_path, envs, methods, [0, 1, 2], ["cql"], finished_only=True
+    )
+    (row,) = table["rows"]  # rnd has no finished seed, the maze no online run
+    expected = [(raw[s] - random_score) / (online - random_score) for s in (0, 2)]
+    assert (row["method"], row["seeds"]) == ("icm", [0, 2])
+    assert row["mean"] == pytest.approx(sum(expected) / 2, rel=1e-12)
+    assert table["finished_only"] is True
+    markdown = (tmp_path / "table4.md").read_text()
+    assert "| mountaincar | cql | icm |" in markdown and "| 0,2 |" in markdown
+    assert "still running" in markdown

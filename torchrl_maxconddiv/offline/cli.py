@@ -23,7 +23,7 @@ from torchrl_maxconddiv.offline.learners import ALGOS, OfflineConfig
 from torchrl_maxconddiv.offline.minari_export import export_minari
 from torchrl_maxconddiv.offline.online import OnlineConfig, run_online
 from torchrl_maxconddiv.offline.run import run_offline
-from torchrl_maxconddiv.offline.table4 import table4
+from torchrl_maxconddiv.offline.table4 import summarize_table4, table4
 from torchrl_maxconddiv.trainers.config import METHODS, ConfigError
 
 __all__ = ["COMMANDS", "add_commands"]
@@ -205,6 +205,12 @@ def add_commands(commands: Any) -> None:
     )
     t.add_argument("--out", type=Path, required=True, metavar="DIR")
     t.add_argument("--quiet", action="store_true")
+    t.add_argument(
+        "--summarize",
+        action="store_true",
+        help="run nothing: write the table of the runs finished so far "
+        "(each row over its finished seeds)",
+    )
 
 
 def _handle(command: str, run: Callable[[], int]) -> int:
@@ -342,6 +348,17 @@ def _table4(args: argparse.Namespace) -> int:
             offline["eval_episodes"] = online["eval_episodes"] = args.eval_episodes
         if args.quiet:
             collect_options["progress_every"] = 0
+        if args.summarize:
+            summarize_table4(
+                args.out,
+                args.envs,
+                args.methods,
+                args.seeds,
+                args.algos,
+                finished_only=True,
+            )
+            print((args.out / "table4.md").read_text(), end="")
+            return 0
         table4(
             args.envs,
             args.methods,

@@ -201,20 +201,34 @@ def summarize_table4(
     methods: Sequence[str],
     seeds: Sequence[int],
     algos: Sequence[str] = ("cql",),
+    finished_only: bool = False,
 ) -> dict[str, Any]:
-    """Reads the finished runs of ``out`` and writes ``table4.{json,csv,md}``."""
+    """Reads the finished runs of ``out`` and writes ``table4.{json,csv,md}``.
+
+    ``finished_only``: a table of what has finished so far (a protocol still
+    running): each row over the seeds whose offline run has its
+    ``metrics.json`` (listed in the row's ``seeds``), rows and envs with none
+    left out; otherwise every run must be there.
+    """
     out = Path(out)
     rows = []
     for env in envs:
-        online = _read_json(out / env / "online" / "metrics.json")
+        online_metrics = out / env / "online" / "metrics.json"
+        if finished_only and not online_metrics.is_file():
+            continue
+        online = _read_json(online_metrics)
         random = online["random_score"]
         optimal = optimal_task_return(env)
         for algo in _algos_for(env, algos):
             for method in methods:
-                runs = [
-                    _read_json(out / env / f"{method}-seed{s}" / algo / "metrics.json")
+                paths = {
+                    s: out / env / f"{method}-seed{s}" / algo / "metrics.json"
                     for s in seeds
-                ]
+                }
+                done = [s for s, p in paths.items() if p.is_file() or not finished_only]
+                if not done:
+                    continue
+                runs = [_read_json(paths[s]) for s in done]
                 scores = [r["normalized_score"] for r in runs]
                 mean, low, high = _mean_interval(scores)
                 raw = [r["score"] for r in runs]
@@ -234,7 +248,7 @@ def summarize_table4(
                         "env": env,
                         "algo": algo,
                         "method": method,
-                        "seeds": list(seeds),
+                        "seeds": done,
                         "normalized_scores": scores,
                         "raw_scores": raw,
                         "mean": mean,
@@ -255,10 +269,10 @@ def summarize_table4(
                         "offline_steps": runs[0]["steps"],
                     }
                 )
-    table = {"rows": rows}
+    table = {"rows": rows, "finished_only": finished_only}
     write_json(out / "table4.json", table)
     _write(out / "table4.csv", _csv(rows))
-    _write(out / "table4.md", _markdown(rows))
+    _write(out / "table4.md", _markdown(rows, finished_only))
     return table
 
 
@@ -309,7 +323,7 @@ def _fmt(value: float | None) -> str:
     return "nan" if not math.isfinite(value) else f"{value:.3f}"
 
 
-def _markdown(rows: list[dict[str, Any]]) -> str:
+def _markdown(rows: list[dict[str, Any]], finished_only: bool = False) -> str:
     lines = [
         "# Table 4 (ExORL protocol)",
         "",
@@ -319,6 +333,15 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
         "`optimal` the exact best return (a shortest path, then staying on the "
         "goal); `nan` where the reference scores no better than random.",
         "",
+        *(
+            [
+                "The runs finished so far (the protocol is still running): each "
+                "row over the seeds listed.",
+                "",
+            ]
+            if finished_only
+            else []
+        ),
         "| env | algo | method | ours | paper | ours / optimal | seeds | online "
         "| random | optimal | frames | steps |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -334,7 +357,7 @@ def _markdown(rows: list[dict[str, Any]]) -> str:
         optimal = "–" if r["optimal_score"] is None else f"{r['optimal_score']:.4g}"
         lines.append(
             f"| {r['env']} | {r['algo']} | {r['method']} | {ours} | "
-            f"{_fmt(r['paper'])} | {by_optimal} | {len(r['seeds'])} | "
+            f"{_fmt(r['paper'])} | {by_optimal} | {','.join(map(str, r['seeds']))} | "
             f"{r['online_score']:.4g} | {r['random_score']:.4g} | {optimal} | "
             f"{r['dataset_frames']} | {r['offline_steps']} |"
         )
