@@ -11,12 +11,19 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from tensordict import TensorDict
 
 from torchrl_maxconddiv.envs import LAYOUT_WALLS, MAZE_WALLS
 from torchrl_maxconddiv.envs.maze import GOAL, MOVES, START, shortest_path_length
-from torchrl_maxconddiv.offline import evaluate_return, optimal_task_return
+from torchrl_maxconddiv.offline import (
+    evaluate_return,
+    optimal_task_return,
+    write_dataset,
+)
+from torchrl_maxconddiv.offline.dataset import goal_transitions
 from torchrl_maxconddiv.offline.run import normalized
 from torchrl_maxconddiv.offline.table4 import summarize_table4
+from torchrl_maxconddiv.trainers import ConfigError
 
 
 def relaxed_distances(walls: np.ndarray, source: tuple[int, int]) -> np.ndarray:
@@ -192,3 +199,38 @@ def test_a_partial_table_uses_the_finished_seeds(tmp_path, capsys):
     markdown = (tmp_path / "table4.md").read_text()
     assert "| mountaincar | cql | icm |" in markdown and "| 0,2 |" in markdown
     assert "still running" in markdown
+    assert [r["goal_transitions"] for r in table["rows"]] == [[None, None]]  # no data
+    with pytest.raises(ConfigError, match="out: .* not a folder"):
+        summarize_table4(tmp_path / "nothing", envs, methods, [0], finished_only=True)
+
+
+def test_goal_transitions_count_the_goal_and_the_flag(tmp_path):
+    rng = np.random.default_rng()
+    n = 40
+    reached = rng.random(n) < 0.2
+    rows = TensorDict(
+        {
+            "observation": torch.zeros(n, 2),
+            "action": torch.zeros(n, 4),
+            "episode": torch.zeros(n, dtype=torch.int64),
+            "step": torch.arange(n),
+            "next": {
+                "observation": torch.zeros(n, 2),
+                "reward": torch.from_numpy(reached).float().unsqueeze(-1),
+                "terminated": torch.from_numpy(reached).unsqueeze(-1),
+                "truncated": torch.zeros(n, 1, dtype=torch.bool),
+                "done": torch.from_numpy(reached).unsqueeze(-1),
+            },
+        },
+        [n],
+    )
+    maze = rows.clone()
+    maze["next", "terminated"].zero_()  # the maze never terminates
+    write_dataset(tmp_path / "maze", maze, {"env": "maze"})
+    car = rows.clone()
+    car["next", "reward"].fill_(-1.0)  # MountainCar: -1 per step, the flag ends it
+    write_dataset(tmp_path / "car", car, {"env": "mountaincar"})
+    write_dataset(tmp_path / "hopper", car, {"env": "hopper"})
+    assert goal_transitions(tmp_path / "maze") == int(reached.sum())
+    assert goal_transitions(tmp_path / "car") == int(reached.sum())
+    assert goal_transitions(tmp_path / "hopper") is None

@@ -81,6 +81,7 @@ __all__ = [
     "DatasetError",
     "code_version",
     "episode_ids",
+    "goal_transitions",
     "load_dataset",
     "load_transitions",
     "optimal_task_return",
@@ -345,6 +346,22 @@ def write_dataset(
 
 
 # ------------------------------------------------------------------ reading
+def goal_transitions(folder: str | os.PathLike) -> int | None:
+    """How many of a dataset's transitions reach the task's goal: on the grid
+    worlds those that end on the goal cell (task reward 1), on MountainCar
+    those that end the episode at the flag (``terminated``); ``None`` on the
+    MuJoCo envs, which have no goal. An offline learner cannot learn a goal
+    its data never reaches: 0 here explains a score of 0.
+    """
+    meta = read_metadata(folder)
+    rows = load_transitions(folder, verify=False)
+    if env_facts(meta["env"]).grid_cells:
+        return int((rows.get(("next", "reward")) > 0).sum())
+    if meta["env"] == "mountaincar":
+        return int(rows.get(("next", "terminated")).sum())
+    return None
+
+
 def read_metadata(folder: str | os.PathLike) -> dict[str, Any]:
     """The dataset's ``metadata.json``; :class:`DatasetError` if it has none."""
     folder = Path(folder)

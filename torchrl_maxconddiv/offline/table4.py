@@ -36,6 +36,7 @@ from torchrl_maxconddiv.experiments.compare import bootstrap_interval
 from torchrl_maxconddiv.offline.collect import collect
 from torchrl_maxconddiv.offline.dataset import (
     DatasetError,
+    goal_transitions,
     optimal_task_return,
     read_metadata,
 )
@@ -211,6 +212,8 @@ def summarize_table4(
     left out; otherwise every run must be there.
     """
     out = Path(out)
+    if not out.is_dir():
+        raise ConfigError("out", f"{out} is not a folder of table4 runs.")
     rows = []
     for env in envs:
         online_metrics = out / env / "online" / "metrics.json"
@@ -266,6 +269,10 @@ def summarize_table4(
                         "optimal_score": optimal,
                         "online_budget": online["budget"],
                         "dataset_frames": runs[0]["dataset_frames"],
+                        "goal_transitions": [
+                            _goal_transitions(out / env / f"{method}-seed{s}")
+                            for s in done
+                        ],
                         "offline_steps": runs[0]["steps"],
                     }
                 )
@@ -274,6 +281,13 @@ def summarize_table4(
     _write(out / "table4.csv", _csv(rows))
     _write(out / "table4.md", _markdown(rows, finished_only))
     return table
+
+
+def _goal_transitions(folder: Path) -> int | None:
+    """:func:`goal_transitions` of ``folder``'s dataset; ``None`` without one
+    (a table of runs written by hand)."""
+    dataset = folder / "dataset"
+    return goal_transitions(dataset) if _is_dataset(dataset) else None
 
 
 def _mean_interval(scores: Sequence[float | None]) -> tuple[float, float, float]:
@@ -331,7 +345,9 @@ def _markdown(rows: list[dict[str, Any]], finished_only: bool = False) -> str:
         "over seeds [bootstrap 95 % interval]; the paper's CQL number beside it. "
         "On the grid worlds also `(score - random) / (optimal - random)`, "
         "`optimal` the exact best return (a shortest path, then staying on the "
-        "goal); `nan` where the reference scores no better than random.",
+        "goal); `nan` where the reference scores no better than random. The last "
+        "column: per seed, the dataset's transitions that reach the goal (the "
+        "maze's goal cell, MountainCar's flag).",
         "",
         *(
             [
@@ -343,8 +359,8 @@ def _markdown(rows: list[dict[str, Any]], finished_only: bool = False) -> str:
             else []
         ),
         "| env | algo | method | ours | paper | ours / optimal | seeds | online "
-        "| random | optimal | frames | steps |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| random | optimal | frames | steps | goal transitions in the data |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         ours = f"{_fmt(r['mean'])} [{_fmt(r['ci_low'])}, {_fmt(r['ci_high'])}]"
@@ -355,11 +371,12 @@ def _markdown(rows: list[dict[str, Any]], finished_only: bool = False) -> str:
             else "–"
         )
         optimal = "–" if r["optimal_score"] is None else f"{r['optimal_score']:.4g}"
+        goals = " / ".join("–" if g is None else str(g) for g in r["goal_transitions"])
         lines.append(
             f"| {r['env']} | {r['algo']} | {r['method']} | {ours} | "
             f"{_fmt(r['paper'])} | {by_optimal} | {','.join(map(str, r['seeds']))} | "
             f"{r['online_score']:.4g} | {r['random_score']:.4g} | {optimal} | "
-            f"{r['dataset_frames']} | {r['offline_steps']} |"
+            f"{r['dataset_frames']} | {r['offline_steps']} | {goals} |"
         )
     budgets = sorted({f"{r['env']}: {r['online_budget']}" for r in rows})
     lines += ["", "Online reference budgets:", ""]
