@@ -415,3 +415,27 @@ class TestOnlineResume:
         (tmp_path / "run" / "checkpoint.pt").write_bytes(b"not a checkpoint")
         with pytest.raises(RuntimeError, match="checkpoint.pt does not load"):
             run_online(config, tmp_path / "run")
+
+
+def test_table4_runs_method_variants(tmp_path, capsys):
+    args = [
+        "table4", "--envs", "mountaincar", "--methods", "maxconddiv:split=newest",
+        "--seeds", "0", "--frames", "300", "--steps", "10", "--online-frames", "200",
+        "--eval-episodes", "1", "--small", "--quiet", "--out", str(tmp_path),
+    ]  # fmt: skip
+    assert main(args) == 0
+    folder = tmp_path / "mountaincar" / "maxconddiv+split=newest-seed0"
+    meta = read_metadata(folder / "dataset")
+    assert meta["method"] == "maxconddiv"
+    assert meta["explorer_config"]["config"]["split"] == "newest"
+    (row,) = json.loads((tmp_path / "table4.json").read_text())["rows"]
+    assert row["method"] == "maxconddiv:split=newest" and row["paper"] is None
+    assert "| mountaincar | cql | maxconddiv:split=newest |" in capsys.readouterr().out
+    for bad, named in (("maxconddiv:nosuch=1", "'nosuch' is not an option"),
+                       ("nomethod", "unknown method 'nomethod'"),
+                       ("rnd,rnd", "names one twice")):  # fmt: skip
+        bad_args = list(args)
+        bad_args[bad_args.index("--methods") + 1] = bad
+        assert main(bad_args) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--methods" in err[0] and named in err[0], err

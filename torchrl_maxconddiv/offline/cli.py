@@ -82,6 +82,14 @@ def _names(choices):
     return parse
 
 
+def _labels(text: str) -> list[str]:
+    """Comma-separated method labels (checked by ``table4`` itself)."""
+    labels = [n.strip() for n in text.split(",") if n.strip()]
+    if not labels:
+        raise argparse.ArgumentTypeError(f"must name at least one method, got {text!r}")
+    return labels
+
+
 def _seeds(text: str) -> list[int]:
     try:
         seeds = [_seed(s) for s in text.split(",") if s.strip()]
@@ -185,7 +193,14 @@ def add_commands(commands: Any) -> None:
         "to continue.",
     )
     t.add_argument("--envs", type=_names(ENV_NAMES), required=True, metavar="E,..")
-    t.add_argument("--methods", type=_names(METHODS), required=True, metavar="M,..")
+    t.add_argument(
+        "--methods",
+        type=_labels,
+        required=True,
+        metavar="M,..",
+        help="methods, or variants METHOD:KEY=VALUE[:KEY=VALUE...] "
+        "(e.g. maxconddiv:split=newest)",
+    )
     t.add_argument("--seeds", type=_seeds, default=[0, 1, 2], metavar="S,..")
     t.add_argument("--frames", type=_positive, required=True, metavar="N")
     t.add_argument("--steps", type=_positive, required=True, metavar="K")

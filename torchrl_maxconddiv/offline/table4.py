@@ -10,6 +10,10 @@ score normalised as ``(score - random) / (online - random)``. The folder::
     OUT/<env>/online/                       the reference run
     OUT/<env>/<method>-seed<S>/dataset/     the dataset
     OUT/<env>/<method>-seed<S>/<algo>/      the offline run
+
+A method may be a variant, ``METHOD:KEY=VALUE[:KEY=VALUE...]`` (the explorer
+with those config fields, as in ``compare``; its folders write ``+`` for
+``:``), e.g. ``maxconddiv:split=newest``.
     OUT/table4.{json,csv,md}                the table
 
 Run it again to continue: finished parts are read back, an interrupted
@@ -32,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from torchrl_maxconddiv.envs import ENV_NAMES, env_facts
-from torchrl_maxconddiv.experiments.compare import bootstrap_interval
+from torchrl_maxconddiv.experiments.compare import bootstrap_interval, parse_method
 from torchrl_maxconddiv.offline.collect import collect
 from torchrl_maxconddiv.offline.dataset import (
     DatasetError,
@@ -43,10 +47,10 @@ from torchrl_maxconddiv.offline.dataset import (
 from torchrl_maxconddiv.offline.learners import ALGOS, OfflineConfig
 from torchrl_maxconddiv.offline.online import OnlineConfig, run_online
 from torchrl_maxconddiv.offline.run import normalized, run_offline
-from torchrl_maxconddiv.trainers.config import METHODS, ConfigError
+from torchrl_maxconddiv.trainers.config import ConfigError
 from torchrl_maxconddiv.trainers.run_folder import atomic_write, write_json
 
-__all__ = ["PAPER_TABLE4", "summarize_table4", "table4"]
+__all__ = ["PAPER_TABLE4", "run_folder_name", "summarize_table4", "table4"]
 
 #: The paper's Table 4 (CQL on each explorer's data, normalised by online
 #: SAC): env -> method -> score.
@@ -97,7 +101,6 @@ PAPER_TABLE4: dict[str, dict[str, float]] = {
 def _check(envs, methods, seeds, algos) -> None:
     for name, values, choices in (
         ("envs", envs, ENV_NAMES),
-        ("methods", methods, METHODS),
         ("algos", algos, ALGOS),
     ):
         if not values:
@@ -107,8 +110,35 @@ def _check(envs, methods, seeds, algos) -> None:
                 raise ConfigError(
                     name, f"must be among {', '.join(choices)}, got {value!r}."
                 )
+    if not methods:
+        raise ConfigError("methods", "must name at least one.")
+    if len(set(methods)) != len(methods):
+        raise ConfigError("methods", f"names one twice: {list(methods)!r}.")
+    for env in envs:
+        for label in methods:
+            _variant(env, label)
     if not seeds or any(not isinstance(s, int) or s < 0 for s in seeds):
         raise ConfigError("seeds", f"must be integers >= 0, got {list(seeds)!r}.")
+
+
+def _variant(env: str, label: str) -> tuple[str, dict[str, Any]]:
+    """``(method, explorer options)`` of a method label: a method of
+    :data:`~torchrl_maxconddiv.trainers.METHODS` or a variant of one,
+    ``METHOD:KEY=VALUE[:KEY=VALUE...]``
+    (:func:`~torchrl_maxconddiv.experiments.compare.parse_method`), e.g.
+    ``maxconddiv:split=newest``; a bad label is a :class:`ConfigError`
+    naming ``methods``."""
+    try:
+        return parse_method(env, label)
+    except ValueError as exc:
+        reason = str(exc).removeprefix("methods: ")
+        raise ConfigError("methods", reason) from None
+
+
+def run_folder_name(label: str, seed: int) -> str:
+    """``<label>-seed<S>``, ``:`` of a variant's label written ``+`` (as
+    ``compare``'s run folders)."""
+    return f"{label.replace(':', '+')}-seed{seed}"
 
 
 def table4(
@@ -150,22 +180,23 @@ def table4(
         say(f"{env}: online reference")
         online = run_online(online_cfg, out / env / "online", progress=progress)
         reference = {"online": online["score"], "random": online["random_score"]}
-        for method in methods:
+        for label in methods:
+            method, overrides = _variant(env, label)
             for seed in seeds:
-                folder = out / env / f"{method}-seed{seed}"
+                folder = out / env / run_folder_name(label, seed)
                 dataset = folder / "dataset"
                 if not _is_dataset(dataset):
-                    say(f"{env}: collect {method} seed {seed}")
+                    say(f"{env}: collect {label} seed {seed}")
                     collect(
                         env,
                         method,
                         frames,
                         dataset,
                         seed=seed,
-                        options=collect_options,
+                        options={**dict(collect_options or {}), **overrides},
                     )
                 for algo in _algos_for(env, algos):
-                    say(f"{env}: {algo} on {method} seed {seed}")
+                    say(f"{env}: {algo} on {label} seed {seed}")
                     config = OfflineConfig(
                         algo=algo, steps=steps, seed=seed, **dict(offline_options or {})
                     )
@@ -225,7 +256,7 @@ def summarize_table4(
         for algo in _algos_for(env, algos):
             for method in methods:
                 paths = {
-                    s: out / env / f"{method}-seed{s}" / algo / "metrics.json"
+                    s: out / env / run_folder_name(method, s) / algo / "metrics.json"
                     for s in seeds
                 }
                 done = [s for s, p in paths.items() if p.is_file() or not finished_only]
@@ -270,7 +301,7 @@ def summarize_table4(
                         "online_budget": online["budget"],
                         "dataset_frames": runs[0]["dataset_frames"],
                         "goal_transitions": [
-                            _goal_transitions(out / env / f"{method}-seed{s}")
+                            _goal_transitions(out / env / run_folder_name(method, s))
                             for s in done
                         ],
                         "offline_steps": runs[0]["steps"],
