@@ -324,12 +324,17 @@ class TestLearners:
 
 
 # ------------------------------------------------------------------ table4
-def test_smoke_table4_runs_and_continues(tmp_path, capsys):
-    args = [
-        "table4", "--envs", "mountaincar", "--methods", "random,maxconddiv",
+def smoke_table4_args(methods: str, out) -> list[str]:
+    """A table4 command of a few hundred frames and steps on MountainCar."""
+    return [
+        "table4", "--envs", "mountaincar", "--methods", methods,
         "--seeds", "0", "--frames", "300", "--steps", "10", "--online-frames", "200",
-        "--eval-episodes", "1", "--small", "--quiet", "--out", str(tmp_path),
+        "--eval-episodes", "1", "--small", "--quiet", "--out", str(out),
     ]  # fmt: skip
+
+
+def test_smoke_table4_runs_and_continues(tmp_path, capsys):
+    args = smoke_table4_args("random,maxconddiv", tmp_path)
     assert main(args) == 0
     table = json.loads((tmp_path / "table4.json").read_text())
     rows = {(r["env"], r["method"]): r for r in table["rows"]}
@@ -418,11 +423,7 @@ class TestOnlineResume:
 
 
 def test_table4_runs_method_variants(tmp_path, capsys):
-    args = [
-        "table4", "--envs", "mountaincar", "--methods", "maxconddiv:split=newest",
-        "--seeds", "0", "--frames", "300", "--steps", "10", "--online-frames", "200",
-        "--eval-episodes", "1", "--small", "--quiet", "--out", str(tmp_path),
-    ]  # fmt: skip
+    args = smoke_table4_args("maxconddiv:split=newest", tmp_path)
     assert main(args) == 0
     folder = tmp_path / "mountaincar" / "maxconddiv+split=newest-seed0"
     meta = read_metadata(folder / "dataset")
