@@ -10,11 +10,11 @@ score normalised as ``(score - random) / (online - random)``. The folder::
     OUT/<env>/online/                       the reference run
     OUT/<env>/<method>-seed<S>/dataset/     the dataset
     OUT/<env>/<method>-seed<S>/<algo>/      the offline run
+    OUT/table4.{json,csv,md}                the table
 
 A method may be a variant, ``METHOD:KEY=VALUE[:KEY=VALUE...]`` (the explorer
 with those config fields, as in ``compare``; its folders write ``+`` for
 ``:``), e.g. ``maxconddiv:split=newest``.
-    OUT/table4.{json,csv,md}                the table
 
 Run it again to continue: finished parts are read back, an interrupted
 collection or offline run resumes. The table gives per env, algorithm and
