@@ -113,7 +113,7 @@ def test_the_optimal_return_is_what_a_shortest_path_scores(env):
     walls = LAYOUT_WALLS[layout]
     returns = evaluate_return(env, ToGoal(walls), 1, seed=0)
     assert returns == [optimal_task_return(env)]
-    # one step short of the goal's distance scores one less: the formula's + 1
+    # H - L + 1: the goal is first reached at step L and held to step H
     assert optimal_task_return(env) == 1000 - relaxed_distances(walls, START)[GOAL] + 1
 
 

@@ -206,16 +206,17 @@ def shortest_path_length(
         38
     """
     size = walls.shape[0]
-    goal = (size - 1, size - 1) if goal is None else goal
+    start = tuple(start)
+    goal = (size - 1, size - 1) if goal is None else tuple(goal)
     for name, (row, col) in (("start", start), ("goal", goal)):
         if not (0 <= row < size and 0 <= col < size) or walls[row, col]:
             raise ValueError(f"{name} {(row, col)} is not a free cell of the grid.")
-    distance = {tuple(start): 0}
-    frontier = [tuple(start)]
+    distance = {start: 0}
+    frontier = [start]
     while frontier:
         following = []
         for row, col in frontier:
-            if (row, col) == tuple(goal):
+            if (row, col) == goal:
                 return distance[(row, col)]
             for d_row, d_col in MOVES:
                 cell = (row + d_row, col + d_col)
@@ -228,7 +229,7 @@ def shortest_path_length(
                     distance[cell] = distance[(row, col)] + 1
                     following.append(cell)
         frontier = following
-    raise ValueError(f"goal {tuple(goal)} cannot be reached from start {tuple(start)}.")
+    raise ValueError(f"goal {goal} cannot be reached from start {start}.")
 
 
 MAZE_WALLS = make_maze_walls()

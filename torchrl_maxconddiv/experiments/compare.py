@@ -78,11 +78,17 @@ METRICS = (
 )
 
 
+def run_name(method: str, seed: int) -> str:
+    """The folder name of ``method``'s run (a method or a variant label, see
+    :func:`parse_method`) at ``seed``: ``<label>-seed<seed>``, the label's
+    ``:`` written ``+`` (``maxconddiv+split=newest-seed0``)."""
+    return f"{method.replace(':', '+')}-seed{seed}"
+
+
 def run_folder(out: str | os.PathLike, method: str, seed: int) -> Path:
-    """Where ``compare`` puts the run of ``method`` (a method or a variant
-    label, see :func:`parse_method`) at ``seed``: ``runs/<label>-seed<seed>``,
-    the label's ``:`` written ``+`` (``maxconddiv+split=newest-seed0``)."""
-    return Path(out) / "runs" / f"{method.replace(':', '+')}-seed{seed}"
+    """Where ``compare`` puts the run of ``method`` at ``seed``:
+    ``runs/<run_name(method, seed)>``."""
+    return Path(out) / "runs" / run_name(method, seed)
 
 
 def parse_method(env: str, label: str) -> tuple[str, dict[str, Any]]:

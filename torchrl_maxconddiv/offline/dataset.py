@@ -353,11 +353,11 @@ def goal_transitions(folder: str | os.PathLike) -> int | None:
     MuJoCo envs, which have no goal. An offline learner cannot learn a goal
     its data never reaches: 0 here explains a score of 0.
     """
-    meta = read_metadata(folder)
+    facts = env_facts(read_metadata(folder)["env"])
     rows = load_transitions(folder, verify=False)
-    if env_facts(meta["env"]).grid_cells:
+    if facts.grid_cells:
         return int((rows.get(("next", "reward")) > 0).sum())
-    if meta["env"] == "mountaincar":
+    if facts.task == "flag_rate":
         return int(rows.get(("next", "terminated")).sum())
     return None
 

@@ -36,7 +36,11 @@ from pathlib import Path
 from typing import Any
 
 from torchrl_maxconddiv.envs import ENV_NAMES, env_facts
-from torchrl_maxconddiv.experiments.compare import bootstrap_interval, parse_method
+from torchrl_maxconddiv.experiments.compare import (
+    bootstrap_interval,
+    parse_method,
+    run_name,
+)
 from torchrl_maxconddiv.offline.collect import collect
 from torchrl_maxconddiv.offline.dataset import (
     DatasetError,
@@ -50,7 +54,7 @@ from torchrl_maxconddiv.offline.run import normalized, run_offline
 from torchrl_maxconddiv.trainers.config import ConfigError
 from torchrl_maxconddiv.trainers.run_folder import atomic_write, write_json
 
-__all__ = ["PAPER_TABLE4", "run_folder_name", "summarize_table4", "table4"]
+__all__ = ["PAPER_TABLE4", "summarize_table4", "table4"]
 
 #: The paper's Table 4 (CQL on each explorer's data, normalised by online
 #: SAC): env -> method -> score.
@@ -135,12 +139,6 @@ def _variant(env: str, label: str) -> tuple[str, dict[str, Any]]:
         raise ConfigError("methods", reason) from None
 
 
-def run_folder_name(label: str, seed: int) -> str:
-    """``<label>-seed<S>``, ``:`` of a variant's label written ``+`` (as
-    ``compare``'s run folders)."""
-    return f"{label.replace(':', '+')}-seed{seed}"
-
-
 def table4(
     envs: Sequence[str],
     methods: Sequence[str],
@@ -183,7 +181,7 @@ def table4(
         for label in methods:
             method, overrides = _variant(env, label)
             for seed in seeds:
-                folder = out / env / run_folder_name(label, seed)
+                folder = out / env / run_name(label, seed)
                 dataset = folder / "dataset"
                 if not _is_dataset(dataset):
                     say(f"{env}: collect {label} seed {seed}")
@@ -256,7 +254,7 @@ def summarize_table4(
         for algo in _algos_for(env, algos):
             for method in methods:
                 paths = {
-                    s: out / env / run_folder_name(method, s) / algo / "metrics.json"
+                    s: out / env / run_name(method, s) / algo / "metrics.json"
                     for s in seeds
                 }
                 done = [s for s, p in paths.items() if p.is_file() or not finished_only]
@@ -301,7 +299,7 @@ def summarize_table4(
                         "online_budget": online["budget"],
                         "dataset_frames": runs[0]["dataset_frames"],
                         "goal_transitions": [
-                            _goal_transitions(out / env / run_folder_name(method, s))
+                            _goal_transitions(out / env / run_name(method, s))
                             for s in done
                         ],
                         "offline_steps": runs[0]["steps"],
