@@ -117,6 +117,35 @@ def test_the_optimal_return_is_what_a_shortest_path_scores(env):
     assert optimal_task_return(env) == 1000 - relaxed_distances(walls, START)[GOAL] + 1
 
 
+class Counted:
+    """A policy that counts its calls."""
+
+    def __init__(self, policy):
+        self.policy, self.calls = policy, 0
+
+    def __call__(self, td):
+        self.calls += 1
+        return self.policy(td)
+
+
+def test_a_grid_world_runs_one_episode_of_a_policy_for_all():
+    policy = Counted(ToGoal(LAYOUT_WALLS["maze"]))
+    returns = evaluate_return("maze", policy, 3, seed=0)
+    assert returns == [optimal_task_return("maze")] * 3
+    assert policy.calls == 1000  # one episode: the others are the same
+
+
+def test_other_envs_run_every_episode():
+    def left(td):
+        td.set("action", torch.nn.functional.one_hot(torch.tensor(0), 3))
+        return td
+
+    policy = Counted(left)
+    returns = evaluate_return("mountaincar", policy, 3, seed=0)
+    assert returns == [-500.0] * 3  # never at the flag: -1 for each of 500 steps
+    assert policy.calls == 3 * 500
+
+
 def test_no_optimal_return_off_the_grid_worlds():
     assert optimal_task_return("mountaincar") is None
     assert optimal_task_return("hopper") is None
