@@ -189,7 +189,7 @@ def add_commands(commands: Any) -> None:
         description="For every --envs: the online reference, then per --methods "
         "and --seeds a dataset of --frames and each --algos on it for --steps; "
         "writes DIR/table4.{json,csv,md} (mean normalised score over seeds, "
-        "bootstrap 95 %% interval, the paper's number beside it). Run it again "
+        "bootstrap 95 % interval, the paper's number beside it). Run it again "
         "to continue.",
     )
     t.add_argument("--envs", type=_names(ENV_NAMES), required=True, metavar="E,..")
