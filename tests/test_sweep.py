@@ -53,6 +53,38 @@ def test_each_point_is_a_compare_run_with_its_sigma_and_tau(tmp_path):
     assert "| 0.3 |" in table and "| 2 |" in table
 
 
+def test_a_baseline_runs_at_the_same_seeds_and_is_the_reference(tmp_path):
+    summary = sweep(
+        "maze", [1.0], [6], [0, 1], tmp_path, options=TINY, baseline="random",
+        progress=None,
+    )  # fmt: skip
+    runs = tmp_path / "baseline-random" / "runs"
+    cells = [
+        json.loads((runs / f"random-seed{s}" / "metrics.json").read_text())[
+            "visited_cells"
+        ]
+        for s in (0, 1)
+    ]
+    base = summary["baseline"]
+    assert base["method"] == "random"
+    assert base["visited_cells"] == pytest.approx(sum(cells) / 2)
+    for seed in (0, 1):
+        config = json.loads((runs / f"random-seed{seed}" / "config.json").read_text())
+        assert config["config"]["frames"] == TINY["frames"]
+    table = (tmp_path / "sweep.md").read_text()
+    assert (
+        f"Reference: random (same seeds and options): {base['visited_cells']:.3g}"
+        in table
+    )
+    assert json.loads((tmp_path / "sweep.json").read_text())["baseline"] == base
+
+
+def test_an_unknown_baseline_is_named_before_training(tmp_path):
+    with pytest.raises(ValueError, match="baseline: 'nope'"):
+        sweep("maze", [1.0], [6], [0], tmp_path, baseline="nope", progress=None)
+    assert not any(tmp_path.iterdir())
+
+
 def test_a_second_call_reads_finished_points(tmp_path, monkeypatch):
     sweep("maze", [1.0], [6], [0], tmp_path, options=TINY, progress=None)
     calls = []
@@ -130,3 +162,11 @@ def test_the_command_line(tmp_path, capsys):
     )
     assert "varies" in capsys.readouterr().err
     assert sweep_module.KERNEL_METHODS == ("maxconddiv", "maxjdiv", "cmmd")
+
+
+def test_the_command_line_names_a_bad_baseline(tmp_path, capsys):
+    args = ["sweep", "--env", "maze", "--sigmas", "1", "--widths", "6"]
+    code = main([*args, "--baseline", "nope", "--out", str(tmp_path / "s")])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "baseline: 'nope'" in err and len(err.strip().splitlines()) == 1

@@ -283,6 +283,13 @@ def _parser() -> _Parser:
         metavar="2TAU",
         help="windows 2 tau (even)",
     )
+    sweep_p.add_argument(
+        "--baseline",
+        default=None,
+        metavar="METHOD",
+        help="also run METHOD (e.g. random) at the same seeds and options: the "
+        "table's reference (DIR/baseline-METHOD)",
+    )
     _add_run_options(sweep_p, "of the runs (not sigma, tau)")
 
     eval_p = commands.add_parser(
@@ -585,6 +592,7 @@ def _sweep(args: argparse.Namespace) -> int:
             args.out,
             method=args.method,
             options=options,
+            baseline=args.baseline,
             progress=progress,
         ),
         Path(args.out) / "sweep.md",

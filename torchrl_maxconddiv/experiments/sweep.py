@@ -9,7 +9,10 @@ writes ``sweep.json``, ``sweep.csv`` and ``sweep.md`` (per point: the mean
 over seeds of the visited cells with its bootstrap 95 % interval, the
 entropy, and the share of non-negligible kernel entries ``kernel_share``,
 which says whether the windows were in the kernel's working regime) and
-``sweep.png`` (the mean visited cells on the grid).
+``sweep.png`` (the mean visited cells on the grid). With ``baseline`` (say
+``"random"``) that method runs once at the same seeds and options in
+``<out>/baseline-<method>/``, and its visited cells are the reference the
+table and the figure name.
 
 Examples:
     >>> import tempfile
@@ -28,6 +31,7 @@ Examples:
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -37,10 +41,17 @@ from typing import Any
 
 import numpy as np
 
-from torchrl_maxconddiv.experiments.compare import compare
+from torchrl_maxconddiv.experiments.compare import compare, parse_method
+from torchrl_maxconddiv.trainers import config_class
 from torchrl_maxconddiv.trainers.run_folder import atomic_write
 
-__all__ = ["KERNEL_METHODS", "point_folder", "summarize_sweep", "sweep"]
+__all__ = [
+    "KERNEL_METHODS",
+    "baseline_folder",
+    "point_folder",
+    "summarize_sweep",
+    "sweep",
+]
 
 #: The methods whose reward has a kernel width and a window to sweep.
 KERNEL_METHODS = ("maxconddiv", "maxjdiv", "cmmd")
@@ -53,6 +64,11 @@ def point_folder(out: str | os.PathLike, sigma: float, width: int) -> Path:
     return Path(out) / f"sigma{sigma:g}-2tau{width}"
 
 
+def baseline_folder(out: str | os.PathLike, method: str) -> Path:
+    """The ``compare`` folder of the sweep's reference method."""
+    return Path(out) / f"baseline-{method}"
+
+
 def sweep(
     env: str,
     sigmas: Sequence[float],
@@ -62,6 +78,7 @@ def sweep(
     *,
     method: str = "maxconddiv",
     options: Mapping[str, Any] | None = None,
+    baseline: str | None = None,
     progress: Callable[[str], None] | None = print,
 ) -> dict[str, Any]:
     """Runs ``method`` at every ``sigma`` x ``2 tau`` (``widths``) and seed.
@@ -78,6 +95,9 @@ def sweep(
             ``"maxconddiv"``.
         options (mapping, optional): config fields for every run, as
             ``compare``'s (``sigma`` and ``tau`` are the sweep's own).
+        baseline (str, optional): a method of ``compare`` (e.g. ``"random"``)
+            run first at the same seeds with the ``options`` its config has:
+            the reference of the table (``summary["baseline"]``).
         progress (callable, optional): one line per grid point and per run.
 
     Returns:
@@ -106,7 +126,24 @@ def sweep(
     for key in ("sigma", "tau"):
         if key in options:
             raise ValueError(f"options: {key!r} is set by sweep itself.")
+    if baseline is not None:
+        try:
+            base_method, _ = parse_method(env, baseline)
+        except ValueError as exc:
+            raise ValueError(f"baseline: {exc}".replace("methods: ", "")) from None
+        fields = {f.name for f in dataclasses.fields(config_class(env, base_method))}
+        base_options = {k: v for k, v in options.items() if k in fields}
     say = progress or (lambda line: None)
+    if baseline is not None:
+        say(f"[baseline] {baseline}")
+        compare(
+            env,
+            [baseline],
+            seeds,
+            baseline_folder(out, baseline),
+            options=base_options,  # those of its config
+            progress=progress,
+        )
     points = [(float(s), int(w)) for s in sigmas for w in widths]
     for i, (sigma, width) in enumerate(points, 1):
         say(f"[point {i}/{len(points)}] sigma {sigma:g}, 2 tau {width}")
@@ -118,7 +155,9 @@ def sweep(
             options={**options, "sigma": sigma, "tau": width // 2},
             progress=progress,
         )
-    return summarize_sweep(out, env=env, method=method, points=points, seeds=seeds)
+    return summarize_sweep(
+        out, env=env, method=method, points=points, seeds=seeds, baseline=baseline
+    )
 
 
 def summarize_sweep(
@@ -128,32 +167,54 @@ def summarize_sweep(
     method: str,
     points: Sequence[tuple[float, int]],
     seeds: Sequence[int],
+    baseline: str | None = None,
 ) -> dict[str, Any]:
-    """Reads every point's ``summary.json`` and writes the sweep's files."""
+    """Reads every point's ``summary.json`` (and the baseline's) and writes
+    the sweep's files."""
     out = Path(out)
     rows = []
     for sigma, width in points:
-        summary = json.loads(
-            (point_folder(out, sigma, width) / "summary.json").read_text()
-        )
-        stats = summary["per_method"][method]
         row: dict[str, Any] = {"sigma": sigma, "2tau": width}
-        for key in SWEPT:
-            if key in stats:
-                row[key] = stats[key]["mean"]
-                row[f"{key}_ci95"] = stats[key]["ci95"]
-            else:
-                row[key], row[f"{key}_ci95"] = None, None
+        row.update(_means(point_folder(out, sigma, width), method))
         rows.append(row)
     result = {"env": env, "method": method, "seeds": list(seeds), "points": rows}
+    if baseline is not None:
+        result["baseline"] = {
+            "method": baseline,
+            **_means(baseline_folder(out, baseline), baseline),
+        }
     atomic_write(
         out / "sweep.json",
         lambda tmp: Path(tmp).write_text(json.dumps(result, indent=2) + "\n"),
     )
     atomic_write(out / "sweep.csv", lambda tmp: _write_csv(tmp, rows))
     atomic_write(out / "sweep.md", lambda tmp: Path(tmp).write_text(_markdown(result)))
-    result["figure"] = _figure(out, rows)
+    result["figure"] = _figure(out, rows, _baseline_text(result))
     return result
+
+
+def _means(folder: Path, method: str) -> dict[str, Any]:
+    """The :data:`SWEPT` means and intervals of ``method`` in a compare folder."""
+    stats = json.loads((folder / "summary.json").read_text())["per_method"][method]
+    row: dict[str, Any] = {}
+    for key in SWEPT:
+        if key in stats:
+            row[key] = stats[key]["mean"]
+            row[f"{key}_ci95"] = stats[key]["ci95"]
+        else:
+            row[key], row[f"{key}_ci95"] = None, None
+    return row
+
+
+def _baseline_text(result: Mapping[str, Any]) -> str | None:
+    base = result.get("baseline")
+    if base is None or base["visited_cells"] is None:
+        return None
+    low, high = base["visited_cells_ci95"]
+    return (
+        f"{base['method']} (same seeds and options): "
+        f"{_fmt(base['visited_cells'])} [{_fmt(low)}, {_fmt(high)}] visited cells"
+    )
 
 
 def _write_csv(path, rows) -> None:
@@ -206,10 +267,13 @@ def _markdown(result: Mapping[str, Any]) -> str:
                 f"<br>share {_fmt(r['kernel_share'])}"
             )
         lines.append(f"| {sigma:g} | " + " | ".join(cells) + " |")
+    reference = _baseline_text(result)
+    if reference is not None:
+        lines += ["", f"Reference: {reference}."]
     return "\n".join(lines) + "\n\n![sweep.png](sweep.png)\n"
 
 
-def _figure(out: Path, rows) -> str:
+def _figure(out: Path, rows, reference: str | None = None) -> str:
     from matplotlib.figure import Figure
 
     sigmas = sorted({r["sigma"] for r in rows})
@@ -223,7 +287,10 @@ def _figure(out: Path, rows) -> str:
     image = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis")
     ax.set_xticks(range(len(widths)), [str(w) for w in widths])
     ax.set_yticks(range(len(sigmas)), [f"{s:g}" for s in sigmas])
-    ax.set(xlabel="2 tau", ylabel="sigma", title="visited cells (mean over seeds)")
+    title = "visited cells (mean over seeds)"
+    if reference is not None:
+        title += f"\n{reference}"
+    ax.set(xlabel="2 tau", ylabel="sigma", title=title)
     for i in range(len(sigmas)):
         for j in range(len(widths)):
             if np.isfinite(grid[i, j]):
