@@ -130,7 +130,8 @@ def sweep(
         try:
             base_method, _ = parse_method(env, baseline)
         except ValueError as exc:
-            raise ValueError(f"baseline: {exc}".replace("methods: ", "")) from None
+            reason = str(exc).removeprefix("methods: ")
+            raise ValueError(f"baseline: {reason}") from None
         fields = {f.name for f in dataclasses.fields(config_class(env, base_method))}
         base_options = {k: v for k, v in options.items() if k in fields}
     say = progress or (lambda line: None)

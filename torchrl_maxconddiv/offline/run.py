@@ -32,7 +32,7 @@ import torch
 from torchrl.data import TensorDictReplayBuffer, TensorStorage
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_maxconddiv.envs import ENV_FACTS, make_env
+from torchrl_maxconddiv.envs import env_facts, make_env
 from torchrl_maxconddiv.offline.dataset import (
     load_transitions,
     read_metadata,
@@ -72,12 +72,12 @@ def evaluate_return(
     steps, the others 1,000). The return sums
     :func:`~torchrl_maxconddiv.offline.dataset.task_reward`.
 
-    On the grid worlds (``ENV_FACTS[env].grid_cells``: one start cell,
+    On the grid worlds (``env_facts(env).grid_cells``: one start cell,
     deterministic moves) a policy's episodes are all the same: one is run and
     its return given ``episodes`` times. The random policy runs them all.
     """
     repeat = 1
-    if policy is not None and ENV_FACTS[env].grid_cells:
+    if policy is not None and env_facts(env).grid_cells:
         episodes, repeat = 1, episodes
     base = make_env(env, seed=None, rounding=rounding, maxconddiv=False)
     returns = []
