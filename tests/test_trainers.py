@@ -1287,3 +1287,40 @@ def test_reward_norm_run_resumes_exactly(tmp_path):
     assert_same_runs(tmp_path / "a", tmp_path / "b", ("policy", "loss", "reward_scale"))
     with pytest.raises(ConfigError, match="reward_norm"):
         tiny_dqn(reward_norm="max").check()
+
+
+@pytest.mark.parametrize("backend", ["vector", "serial"])
+def test_terminate_when_unhealthy_ends_training_episodes_only(backend):
+    """With the option the training envs end an episode when Hopper falls
+    (uniform random actions fall within 300 steps); without it no step of 300
+    is done; the evaluation env never terminates either way."""
+    falls = []
+    for dies in (False, True):
+        config = tiny_ppo(terminate_when_unhealthy=dies, env_backend=backend)
+        config.check()
+        env = make_train_env(config)
+        try:
+            data = env.rollout(
+                300, train_env.random_policy(env), break_when_any_done=False
+            )
+        finally:
+            env.close()
+        terminated = data["next", "terminated"]
+        assert torch.equal(data["next", "done"], terminated | data["next", "truncated"])
+        falls.append(int(terminated.sum()))
+        evaluation_env = train_env.make_eval_env(config, seed=0)
+        try:
+            steps = evaluation_env.rollout(300, train_env.random_policy(evaluation_env))
+        finally:
+            evaluation_env.close()
+        assert steps.shape[0] == 300 and not steps["next", "done"].any()
+    assert falls[0] == 0 and falls[1] >= config.num_envs
+
+
+def test_terminate_when_unhealthy_needs_a_health_condition():
+    for env in ("hopper", "ant"):
+        tiny_ppo(env=env, terminate_when_unhealthy=True).check()
+    with pytest.raises(ConfigError, match="terminate_when_unhealthy.*halfcheetah"):
+        tiny_ppo(env="halfcheetah", terminate_when_unhealthy=True).check()
+    with pytest.raises(ConfigError, match="terminate_when_unhealthy"):
+        tiny_ppo(terminate_when_unhealthy="yes").check()

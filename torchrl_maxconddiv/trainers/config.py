@@ -220,6 +220,12 @@ class RunConfig:
     #: the env's terminations (an intrinsic reward that is positive then
     #: teaches to avoid them).
     terminal_as_truncation: bool = False
+    #: Hopper, Ant: the training envs end an episode when the robot falls, as
+    #: gymnasium's default does (``make_env``'s default, ``False``, never
+    #: ends one before 1,000 steps; ``docs/envs.md``). The evaluation env is
+    #: the same either way (no termination), so the visited-state counts of
+    #: both settings are comparable.
+    terminate_when_unhealthy: bool = False
     #: The paper's observation noise: states (and continuous actions) rounded to
     #: two decimals, before the intrinsic reward sees them.
     rounding: bool = True
@@ -341,6 +347,13 @@ def check_config(config: RunConfig) -> None:
     )
     check_choice("reward_norm", config.reward_norm, ("none", "std"))
     check_bool("terminal_as_truncation", config.terminal_as_truncation)
+    check_bool("terminate_when_unhealthy", config.terminate_when_unhealthy)
+    if config.terminate_when_unhealthy and not env_facts(config.env).has_health:
+        raise ConfigError(
+            "terminate_when_unhealthy",
+            f"true needs an env with a health condition (hopper, ant), got "
+            f"env={config.env!r}.",
+        )
     check_bool("rounding", config.rounding)
     check_bool("observe_position", config.observe_position)
     if not config.observe_position and not env_facts(config.env).position_dims:

@@ -188,10 +188,11 @@ def make_train_env(
     when it is attached; ``RNDTransform`` only updates its statistics in
     training mode).
     """
-    factory = functools.partial(ResumableEnv, config.env)
+    health = {"terminate_when_unhealthy": config.terminate_when_unhealthy}
+    factory = functools.partial(ResumableEnv, config.env, **health)
     per_env = [{"index": i} for i in range(config.num_envs)]
     if config.env_backend == "vector":
-        batched = ResumableVectorEnv(config.env, config.num_envs)
+        batched = ResumableVectorEnv(config.env, config.num_envs, **health)
     elif config.env_backend == "parallel":
         batched = ParallelEnv(config.num_envs, factory, create_env_kwargs=per_env)
     else:
