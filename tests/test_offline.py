@@ -208,6 +208,50 @@ class TestCollect:
             collect("mountaincar", "maxconddiv", FRAMES, out, options=OPTIONS)
 
 
+MSEE_OPTIONS = dict(OPTIONS, mixture_policies=3, density_steps=50)
+
+
+def test_a_mixture_collection_keeps_its_density_rollouts(tmp_path):
+    """MSEE's density rollouts (2 x 50 of its 700 frames) are in the dataset
+    after the collector's 600 frames, as the rollouts the training made, with
+    their steps and task reward; a collection killed after the second
+    rollout (and after its last checkpoint) resumes to the same dataset."""
+    config = default_config("mountaincar", "msee", frames=FRAMES, **MSEE_OPTIONS)
+    rollouts, batches = {}, []
+    train(
+        config,
+        tmp_path / "ref",
+        on_batch=lambda b, f: batches.append(b.clone()),
+        on_rollout=lambda i, d: rollouts.setdefault(i, d.clone()),
+    )
+    assert sorted(rollouts) == [0, 1] and sum(b.numel() for b in batches) == 600
+    meta = collect("mountaincar", "msee", FRAMES, tmp_path / "ds", options=MSEE_OPTIONS)
+    assert meta["transitions"] == FRAMES and meta["density_frames"] == 100
+    data = load_transitions(tmp_path / "ds")
+    for index in (0, 1):
+        rows = data[600 + 50 * index : 650 + 50 * index]
+        ref = rollouts[index]
+        for key in ("observation", "action", ("next", "observation")):
+            assert torch.equal(rows[key], ref[key].to(rows[key].dtype)), key
+        assert torch.equal(rows[("next", "done")], ref[("next", "done")])
+        assert rows["step"].tolist() == list(range(50))
+        assert (rows["next", "reward"] == -1).all()
+        assert len(set(rows["episode"].tolist())) == 1  # an episode of its own
+    assert not set(data["episode"][600:].tolist()) & set(data["episode"][:600].tolist())
+    out = tmp_path / "resumed"
+    kwargs = dict(options=MSEE_OPTIONS)
+    assert (
+        collect("mountaincar", "msee", FRAMES, out, stop_after_batches=3, **kwargs)
+        is None
+    )
+    partial = tmp_path / "resumed.partial" / "rollouts"
+    assert sorted(p.name for p in partial.iterdir()) == ["rollout_0000", "rollout_0001"]
+    collect("mountaincar", "msee", FRAMES, out, **kwargs)
+    _assert_same(data, load_transitions(out))
+    for key in data.keys(True, True):
+        assert torch.equal(data[key], load_transitions(out)[key]), key
+
+
 # ---------------------------------------------------------------- learners
 def _chain(actions, gamma=0.9):
     """States 0, 1, 2: action 1 moves right, action 0 stays; entering 2 pays 1

@@ -9,10 +9,13 @@ Two ways to collect (ExORL's protocol, as the paper's Appendix C.5 does it):
 - :func:`collect_with_policy` runs a trained run's policy (``--policy RUN``).
 
 While it runs, the collection lives in ``<out>.partial/``: the explorer's run
-folder ``run/`` and one memory-mapped chunk per batch in ``batches/``. Killed,
-it resumes from the run's last checkpoint (call it again): the chunks after
-the checkpoint's frame count are dropped and collected again, so the dataset
-is the one an uninterrupted collection writes. The dataset is assembled in
+folder ``run/``, one memory-mapped chunk per batch in ``batches/`` and, for
+the mixture methods (MSEE, MaxRényi), one per density rollout in
+``rollouts/`` (those steps count in the explorer's budget: the dataset holds
+every step it took). Killed, it resumes from the run's last checkpoint (call
+it again): the chunks after the checkpoint's frame count are dropped and
+collected again, a repeated density rollout rewrites its chunk, so the
+dataset is the one an uninterrupted collection writes. The dataset is assembled in
 ``<out>.partial/dataset/`` and renamed to ``out`` in one step
 (:func:`~torchrl_maxconddiv.offline.dataset.publish`).
 """
@@ -56,6 +59,7 @@ from torchrl_maxconddiv.trainers.train_env import make_train_env, random_policy
 __all__ = ["collect", "collect_with_policy", "work_folder"]
 
 _CHUNK = "frames_"
+_ROLLOUT = "rollout_"
 #: What ``("next", "reward")`` of a dataset holds, in its metadata.
 REWARD_NOTE = (
     "the task reward: the env's own reward; maze and open_grid: 1 on the goal "
@@ -106,11 +110,60 @@ class _ChunkWriter:
         os.replace(tmp, self.folder / f"{_CHUNK}{frames:012d}")
 
 
-def _assemble(chunks: list[tuple[int, Path]], frames: int, data: Path) -> None:
+class _RolloutWriter:
+    """The ``on_rollout`` hook: a density rollout ``index`` as the chunk
+    ``rollout_<index>``, its rows numbered after the ``num_envs`` training
+    sub-envs (``env_index`` ``num_envs + index``), atomically; a repeated
+    rollout (a resumed run) replaces its chunk."""
+
+    def __init__(self, folder: Path, env: str, num_envs: int) -> None:
+        self.folder = folder
+        self.env = env
+        self.num_envs = num_envs
+        folder.mkdir(parents=True, exist_ok=True)
+
+    def __call__(self, index: int, data: TensorDictBase) -> None:
+        rows = transitions_of(
+            data.reshape(1, -1),
+            self.env,
+            ("next", "reward"),
+            first_env_index=self.num_envs + index,
+        )
+        tmp = self.folder / f".tmp-{index:04d}"
+        final = self.folder / f"{_ROLLOUT}{index:04d}"
+        for old in (tmp, final):
+            if old.exists():
+                shutil.rmtree(old)
+        rows.memmap(tmp)
+        os.replace(tmp, final)
+
+
+def _rollouts(folder: Path, frames: int) -> list[Path]:
+    """The density rollouts' chunks, in order; they must be numbered 0, 1,
+    ... without a gap and hold ``frames`` rows together."""
+    found = []
+    if folder.is_dir():
+        found = sorted(p for p in folder.iterdir() if p.name.startswith(_ROLLOUT))
+    names = [f"{_ROLLOUT}{i:04d}" for i in range(len(found))]
+    if [p.name for p in found] != names:
+        raise DatasetError(f"{folder}: rollouts {[p.name for p in found]} have a gap.")
+    total = sum(TensorDict.load_memmap(p).shape[0] for p in found)
+    if total != frames:
+        raise DatasetError(f"{folder}: the rollouts hold {total} frames, not {frames}.")
+    return found
+
+
+def _assemble(
+    chunks: list[tuple[int, Path]],
+    frames: int,
+    data: Path,
+    rollouts: list[Path] = (),
+) -> None:
     """Writes the chunks' rows into ``data``, episode after episode.
 
     The rows of each episode keep their time order (a stable sort by
-    episode id); the chunks must add up to ``frames`` without a gap.
+    episode id); the batches' chunks must add up to ``frames`` without a
+    gap; the ``rollouts``' rows (their own sub-envs) come after them.
     """
     parts = [TensorDict.load_memmap(path) for _, path in chunks]
     total = 0
@@ -120,6 +173,8 @@ def _assemble(chunks: list[tuple[int, Path]], frames: int, data: Path) -> None:
             raise DatasetError(f"{path}: ends at {total} frames, not {count}.")
     if total != frames:
         raise DatasetError(f"{data}: the batches hold {total} frames, not {frames}.")
+    parts += [TensorDict.load_memmap(path) for path in rollouts]
+    total += sum(part.shape[0] for part in parts[len(chunks) :])
     episode = episode_ids(
         torch.cat([part.get("env_index") for part in parts]),
         torch.cat([part.get(("next", "done")) for part in parts]),
@@ -226,16 +281,20 @@ def collect(
             resume=resume,
             stop_after_batches=stop_after_batches,
             on_batch=writer,
+            on_rollout=_RolloutWriter(work / "rollouts", config.env, config.num_envs),
         )
         if metrics is None:
             return None
     metrics = run.read_metrics()
-    collected = metrics["frames"] - metrics.get("density_frames", 0)
+    density = metrics.get("density_frames", 0)
+    rollouts = _rollouts(work / "rollouts", density)
     if stage.exists():
         shutil.rmtree(stage)
     stage.mkdir()
-    _assemble(_chunks(work / "batches"), collected, stage / "data")
-    info = _info(config, "train", collected)
+    _assemble(
+        _chunks(work / "batches"), metrics["frames"] - density, stage / "data", rollouts
+    )
+    info = _info(config, "train", metrics["frames"], density_frames=density)
     publish(stage, out, info, explorer=run.path)
     shutil.rmtree(work)
     return read_metadata(out)

@@ -169,20 +169,27 @@ def optimal_task_return(env: str) -> float | None:
 
 
 def transitions_of(
-    batch: TensorDictBase, env: str, reward_key: Any = ("next", "extrinsic_reward")
+    batch: TensorDictBase,
+    env: str,
+    reward_key: Any = ("next", "extrinsic_reward"),
+    *,
+    first_env_index: int = 0,
 ) -> TensorDict:
     """The rows of :data:`KEYS` of a collected batch, flattened (a copy).
 
     ``batch`` is a collector's ``[num_envs, T]`` batch of the run's training
     env (:func:`~torchrl_maxconddiv.trainers.train_env.make_train_env`), whose
     env reward is ``reward_key``; the rows come sub-env by sub-env, with their
-    sub-env in ``"env_index"``. ``"episode"`` numbers the episodes of this
-    batch alone (:func:`episode_ids`); a collection renumbers them over all
-    its batches.
+    sub-env in ``"env_index"`` (from ``first_env_index``: a mixture method's
+    density rollouts, ``[1, T]`` with ``reward_key=("next", "reward")``, are
+    numbered after the training sub-envs). ``"episode"`` numbers the episodes
+    of this batch alone (:func:`episode_ids`); a collection renumbers them
+    over all its batches.
     """
     flat = batch.reshape(-1)
     nxt = flat.get("next")
     env_index = torch.arange(batch.shape[0]).unsqueeze(-1).expand(batch.shape[:2])
+    env_index = env_index + first_env_index
     return TensorDict(
         {
             "observation": flat.get("observation").clone(),

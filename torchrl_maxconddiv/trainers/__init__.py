@@ -149,9 +149,12 @@ def train(
     resume: bool = False,
     stop_after_batches: int | None = None,
     on_batch: Callable[[Any, int], None] | None = None,
+    on_rollout: Callable[[int, Any], None] | None = None,
 ) -> dict[str, Any] | None:
     """Runs the trainer of ``config`` (DQN, PPO or the random baseline);
-    ``on_batch(batch, frames)`` sees every collected batch (:func:`train_loop`)."""
+    ``on_batch(batch, frames)`` sees every collected batch and
+    ``on_rollout(index, data)`` every rollout of the trainer's own envs
+    (:func:`train_loop`)."""
     return train_loop(
         config,
         out,
@@ -159,6 +162,7 @@ def train(
         resume=resume,
         stop_after_batches=stop_after_batches,
         on_batch=on_batch,
+        on_rollout=on_rollout,
     )
 
 

@@ -85,6 +85,10 @@ class Algorithm:
             faster twin of it under the collectors' random exploration (same
             parameters, same draws), such as PPO's
             :class:`~torchrl_maxconddiv.trainers.ppo.TensorActor`.
+        rollouts: ``() -> [(index, data)]``: the rollouts of the algorithm's
+            own envs since the last call (the mixture methods' density
+            rollouts, ``data`` ``[T]``; ``index`` numbers them within the run,
+            and a resumed run that repeats one gives it the same index).
     """
 
     policy: Callable | None
@@ -96,6 +100,7 @@ class Algorithm:
     eval_policy: Callable | None = None
     counts: Callable[[], Mapping[str, int]] | None = None
     collect_policy: Callable | None = None
+    rollouts: Callable[[], list[tuple[int, TensorDictBase]]] | None = None
 
 
 def train_loop(
@@ -106,6 +111,7 @@ def train_loop(
     resume: bool = False,
     stop_after_batches: int | None = None,
     on_batch: Callable[[TensorDictBase, int], None] | None = None,
+    on_rollout: Callable[[int, TensorDictBase], None] | None = None,
 ) -> dict[str, Any] | None:
     """Trains ``build``'s algorithm on the intrinsic reward, evaluates, writes ``out``.
 
@@ -126,6 +132,11 @@ def train_loop(
             collector gave it (before :func:`prepare_batch` and any update;
             ``frames``: the count including it); it must not modify the batch.
             The exploration datasets (:mod:`torchrl_maxconddiv.offline`) use it.
+        on_rollout: ``on_rollout(index, data)`` on every rollout of the
+            algorithm's own envs (``Algorithm.rollouts``: the mixture methods'
+            density rollouts, which count in ``config.frames`` too), after the
+            update of the batch during which it ran; a resumed run calls it
+            again for a repeated rollout, with the same ``index``.
 
     Returns:
         the final metrics (also in ``out/metrics.json``), or ``None`` when stopped
@@ -142,12 +153,16 @@ def train_loop(
     threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)
     try:
-        return _loop(config, run, build, checkpoint, stop_after_batches, on_batch)
+        return _loop(
+            config, run, build, checkpoint, stop_after_batches, on_batch, on_rollout
+        )
     finally:
         torch.set_num_threads(threads)
 
 
-def _loop(config, run, build, checkpoint, stop_after_batches, on_batch=None):
+def _loop(
+    config, run, build, checkpoint, stop_after_batches, on_batch=None, on_rollout=None
+):
     seed_everything(config.seed)
 
     # The env: sub-envs stepped together; ("next", "reward") is the intrinsic
@@ -206,6 +221,11 @@ def _loop(config, run, build, checkpoint, stop_after_batches, on_batch=None):
         )
         run.save_checkpoint(state, frames)
 
+    def own_rollouts() -> None:
+        for index, data in algorithm.rollouts() if algorithm.rollouts else ():
+            if on_rollout is not None:
+                on_rollout(index, data)
+
     progress = Progress(total_frames, frames, config.progress_every)
     start = time.perf_counter()
     stopped, batches_this_call = False, 0
@@ -222,6 +242,7 @@ def _loop(config, run, build, checkpoint, stop_after_batches, on_batch=None):
             extra = dict(reward.update(batch))
             if algorithm.update is not None:
                 extra = {**algorithm.update(batch, frames), **extra}
+            own_rollouts()
             if policy is not None:
                 collector.update_policy_weights_()
             metrics = stats.log_batch(logger, batch, frames, extra)

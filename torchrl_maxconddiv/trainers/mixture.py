@@ -39,7 +39,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, StepCounter
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_maxconddiv.cell_rewards import CellRewardTransform
@@ -142,6 +142,7 @@ class _MixtureTrainer:
         self.stage_frames = math.ceil(self.collect_frames / trained)
         self.stage_start = 0
         self.density_frames = 0
+        self.pending: list[tuple[int, TensorDictBase]] = []  # Algorithm.rollouts
         self._estimate_density([])  # of the random policy alone
         self.inner = inner_build(config, env)
         self.mixture.members.append(self.inner.policy)
@@ -159,6 +160,7 @@ class _MixtureTrainer:
         finished.members.extend(members)
         seed = config.seed + DENSITY_SEED_OFFSET + len(members)
         env = self.make_eval_env(config, seed)
+        env.append_transform(StepCounter())  # the datasets' "step" (offline)
         exploration = {
             "random": ExplorationType.RANDOM,
             "deterministic": ExplorationType.DETERMINISTIC,
@@ -177,6 +179,13 @@ class _MixtureTrainer:
             env.close()
         self.density_frames += config.density_steps
         self.reward.set_table(reward_table(config, self.reward, data))
+        self.pending.append((len(members), data))
+
+    def rollouts(self) -> list[tuple[int, TensorDictBase]]:
+        """The density rollouts since the last call, as ``(members, data)``:
+        the rollout of the random policy and ``members`` trained ones."""
+        pending, self.pending = self.pending, []
+        return pending
 
     def update(self, batch: TensorDictBase, frames: int) -> dict[str, float]:
         local = frames - self.stage_start
@@ -281,4 +290,5 @@ def build_mixture(
         frames=trainer.collect_frames,
         eval_policy=trainer.mixture,
         counts=trainer.counts,
+        rollouts=trainer.rollouts,
     )
