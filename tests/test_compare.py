@@ -53,7 +53,7 @@ def test_every_run_is_trained_and_summarised(two_by_two):
     out, summary, lines = two_by_two
     assert len(lines) == 4 and all("training into" in line for line in lines)
     for method in ("maxconddiv", "random"):
-        values = []
+        values, episodes = [], []
         for seed in (0, 1):
             metrics = json.loads(
                 (run_folder(out, method, seed) / "metrics.json").read_text()
@@ -61,8 +61,10 @@ def test_every_run_is_trained_and_summarised(two_by_two):
             assert metrics["method"] == method and metrics["seed"] == seed
             assert metrics["frames"] == TINY["frames"]
             values.append(metrics["visited_cells"])
+            episodes.append(metrics["train_episodes"])
         stats = summary["per_method"][method]["visited_cells"]
         assert stats["values"] == values
+        assert summary["per_method"][method]["train_episodes"]["values"] == episodes
         assert stats["mean"] == pytest.approx(np.mean(values))
         low, high = stats["ci95"]
         assert min(values) <= low <= stats["mean"] <= high <= max(values)

@@ -72,6 +72,7 @@ METRICS = (
     "visited_pct",
     "entropy",
     "train_visited_cells",
+    "train_episodes",
     "us_per_frame",
     "reward_nonfinite_count",
     "kernel_share",
