@@ -314,3 +314,47 @@ def test_cli_compare_variants(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--methods" in err and "'nope' is not an option of 'rnd'" in err
     assert not (tmp_path / "runs").exists()
+
+
+def test_extend_from_continues_the_smaller_budget_as_from_scratch(two_by_two, tmp_path):
+    """Runs of a larger budget continue their finished twins of the smaller
+    one (same metrics as from scratch); a twin of other options is not used."""
+    small, _, _ = two_by_two
+    options = dict(TINY, frames=150)
+    lines = []
+    compare(
+        "maze",
+        ["maxconddiv"],
+        [0, 1],
+        tmp_path / "ext",
+        options=options,
+        progress=lines.append,
+        extend_from=small,
+    )
+    assert all("extending" in line for line in lines) and len(lines) == 2
+    compare(
+        "maze", ["maxconddiv"], [0], tmp_path / "new", options=options, progress=None
+    )
+    timing = {"train_seconds", "eval_seconds", "frames_per_second"}
+    got, want = (
+        {
+            k: v
+            for k, v in json.loads(
+                (run_folder(d, "maxconddiv", 0) / "metrics.json").read_text()
+            ).items()
+            if k not in timing
+        }
+        for d in (tmp_path / "ext", tmp_path / "new")
+    )
+    assert got == want and got["frames"] == 150
+    lines.clear()
+    compare(
+        "maze",
+        ["maxconddiv"],
+        [0],
+        tmp_path / "other",
+        options=dict(options, gamma=0.8),
+        progress=lines.append,
+        extend_from=small,
+    )
+    assert "training into" in lines[0]

@@ -35,6 +35,7 @@ from torchrl_maxconddiv.trainers import (
     config_from_dict,
     default_config,
     evaluate_run,
+    extend,
     load_policy,
     train,
 )
@@ -1324,3 +1325,42 @@ def test_terminate_when_unhealthy_needs_a_health_condition():
         tiny_ppo(env="halfcheetah", terminate_when_unhealthy=True).check()
     with pytest.raises(ConfigError, match="terminate_when_unhealthy"):
         tiny_ppo(terminate_when_unhealthy="yes").check()
+
+
+class TestExtend:
+    """A finished run continued to a larger budget is the run of that budget."""
+
+    def test_dqn_extended_is_the_longer_run(self, dqn_run, tmp_path):
+        # 400 frames: checkpoints at 300 and 400 (the end); on from 300
+        train(tiny_dqn(frames=400), tmp_path / "short")
+        extend(tmp_path / "short", tmp_path / "long", 600, stop_after_batches=1)
+        assert not RunFolder(tmp_path / "long").is_finished()
+        extend(tmp_path / "short", tmp_path / "long", 600)  # resumes it
+        assert_same_runs(dqn_run[0], tmp_path / "long", ("policy", "loss", "optimizer"))
+        assert RunFolder(tmp_path / "short").read_metrics()["frames"] == 400
+
+    def test_ppo_extended_is_the_longer_run(self, ppo_run, tmp_path):
+        # 200 frames: checkpoints at 160 and 240 (the end: 3 batches of 80)
+        train(tiny_ppo(frames=200), tmp_path / "short")
+        extend(tmp_path / "short", tmp_path / "long", 240)
+        assert_same_runs(ppo_run[0], tmp_path / "long", ("policy", "value"))
+
+    def test_bad_extensions_are_refused(self, ppo_run, tmp_path):
+        finished = ppo_run[0]
+        with pytest.raises(ConfigError, match="frames.*above the source run's 240"):
+            extend(finished, tmp_path / "a", 240)
+        with pytest.raises(FileNotFoundError, match="not a finished run"):
+            extend(tmp_path / "nothing", tmp_path / "b", 480)
+        msee = tiny_ppo(method="msee", mixture_policies=2, density_steps=40)
+        train(msee, tmp_path / "msee")
+        with pytest.raises(ConfigError, match="msee run cannot be extended"):
+            extend(tmp_path / "msee", tmp_path / "c", 480)
+        extend(finished, tmp_path / "d", 320, stop_after_batches=0)
+        with pytest.raises(FileExistsError, match="another run"):
+            extend(finished, tmp_path / "d", 400)
+        train(tiny_ppo(frames=80), tmp_path / "one")  # its only checkpoint: the end
+        with pytest.raises(FileNotFoundError, match="no checkpoint before its final"):
+            extend(tmp_path / "one", tmp_path / "e", 480)
+        assert not any(
+            p.exists() for p in (tmp_path / "a", tmp_path / "b", tmp_path / "c")
+        )

@@ -255,6 +255,15 @@ def _parser() -> _Parser:
         "in DIR/runs/<METHOD+KEY=VALUE...>-seed<S>), each a row of the summary",
     )
     _add_run_options(compare_p, "for every run that has it", eval_every=True)
+    compare_p.add_argument(
+        "--extend-from",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="a compare folder of fewer --frames: a run whose twin there is "
+        "finished (same options, a smaller budget) continues it, the same run "
+        "as from scratch (mixture methods excepted)",
+    )
 
     sweep_p = commands.add_parser(
         "sweep",
@@ -615,6 +624,7 @@ def _compare(args: argparse.Namespace) -> int:
             args.out,
             options=options,
             progress=progress,
+            extend_from=args.extend_from,
         ),
         Path(args.out) / "summary.md",
         args.quiet,

@@ -49,10 +49,13 @@ from torchrl_maxconddiv.envs import env_facts
 from torchrl_maxconddiv.evaluation import TASK_METRICS
 from torchrl_maxconddiv.trainers import (
     METHODS,
+    MIXTURE_METHODS,
     ConfigError,
     RunFolder,
     config_class,
+    config_from_dict,
     default_config,
+    extend,
     train,
 )
 from torchrl_maxconddiv.trainers.config import parse_field
@@ -158,6 +161,27 @@ def _check_same_run(folder: Path, config: Any, keys: Sequence[str]) -> None:
             )
 
 
+def _extendable(
+    root: str | os.PathLike | None, label: str, seed: int, config: Any
+) -> Path | None:
+    """The finished run of ``root`` that ``config`` (a larger budget) can
+    continue: ``label`` at ``seed``, the same config but fewer frames, a
+    checkpoint before its end, not a mixture method; else ``None``."""
+    if root is None or config.method in MIXTURE_METHODS:
+        return None
+    source = RunFolder(run_folder(root, label, seed))
+    if not source.is_finished() or len(source.checkpoint_paths()) < 2:
+        return None
+    saved = config_from_dict(source.read_config())
+    if saved.frames >= config.frames:
+        return None
+    return (
+        source.path
+        if dataclasses.replace(saved, frames=config.frames) == config
+        else None
+    )
+
+
 def compare(
     env: str,
     methods: Sequence[str],
@@ -166,6 +190,7 @@ def compare(
     *,
     options: Mapping[str, Any] | None = None,
     progress: Callable[[str], None] | None = print,
+    extend_from: str | os.PathLike | None = None,
 ) -> dict[str, Any]:
     """Trains every ``method`` at every seed on ``env``, then summarises.
 
@@ -185,6 +210,12 @@ def compare(
             Defaults to none (the defaults).
         progress (callable, optional): called with one line per run started,
             resumed or found finished. ``None``: quiet. Defaults to ``print``.
+        extend_from (path, optional): a comparison folder of a smaller budget:
+            a run not started here whose twin there is finished, with the same
+            config but fewer ``frames``, continues it
+            (:func:`~torchrl_maxconddiv.trainers.extend`: the same run as one
+            from scratch) instead of starting from nothing. The others train
+            from scratch. Defaults to none.
 
     Returns:
         the summary (also in ``<out>/summary.json``).
@@ -239,6 +270,11 @@ def compare(
             continue
         if folder.exists():  # killed before its first checkpoint
             shutil.rmtree(folder)
+        source = _extendable(extend_from, label, seed, config)
+        if source is not None:
+            say(f"{tag}: extending {source} into {folder}")
+            extend(source, folder, config.frames)
+            continue
         say(f"{tag}: training into {folder}")
         train(config, folder)
     return summarize(out, env=env, methods=methods, seeds=seeds, options=options)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -54,7 +55,11 @@ from torchrl_maxconddiv.trainers.random_baseline import (
     build_random,
     train_random,
 )
-from torchrl_maxconddiv.trainers.run_folder import RunFolder, load_checkpoint
+from torchrl_maxconddiv.trainers.run_folder import (
+    RunFolder,
+    load_checkpoint,
+    write_json,
+)
 from torchrl_maxconddiv.trainers.train_env import make_eval_env
 
 __all__ = [
@@ -73,6 +78,7 @@ __all__ = [
     "config_from_dict",
     "default_config",
     "evaluate_run",
+    "extend",
     "load_policy",
     "train",
     "train_dqn",
@@ -164,6 +170,98 @@ def train(
         on_batch=on_batch,
         on_rollout=on_rollout,
     )
+
+
+def extend(
+    source: str | os.PathLike,
+    out: str | os.PathLike,
+    frames: int,
+    *,
+    stop_after_batches: int | None = None,
+) -> dict[str, Any] | None:
+    """Continues the finished run ``source`` to a budget of ``frames``, in ``out``.
+
+    The run that the same config with ``frames`` gives from scratch, bit for
+    bit (tested): no trainer's schedule reads the budget (DQN's epsilon
+    decays over ``eps_decay_frames``; PPO has none), so training on from a
+    checkpoint of ``source`` takes the same steps. Not from its final
+    checkpoint (training had ended there: the collector's envs are closed and
+    its last batch truncated), but from the one before it, which a finished
+    run keeps: ``out`` gets ``source``'s config with the new ``frames``, its
+    checkpoints and policy snapshots up to that one and its logs, then
+    resumes from it (``checkpoint_every`` frames are trained again). ``source``
+    is left as it is; called again on an unfinished ``out``, it resumes it.
+    The mixture methods (``msee``, ``maxrenyi``) are refused: their stages
+    are shares of the budget.
+
+    Returns:
+        the metrics (also in ``out/metrics.json``), or ``None`` when stopped
+        by ``stop_after_batches`` (as :func:`train_loop`).
+
+    Raises:
+        FileNotFoundError: ``source`` is not a finished run, or keeps no
+            checkpoint before its final one.
+        FileExistsError: ``out`` holds another run.
+        ConfigError: ``frames`` not above the source's, or a mixture method.
+    """
+    src = RunFolder(source)
+    if not src.is_finished():
+        raise FileNotFoundError(f"{src.path} is not a finished run: nothing to extend.")
+    config = config_from_dict(src.read_config())
+    if (
+        isinstance(frames, bool)
+        or not isinstance(frames, int)
+        or frames <= config.frames
+    ):
+        raise ConfigError(
+            "frames",
+            f"must be an integer above the source run's {config.frames}, "
+            f"got {frames!r}.",
+        )
+    if config.method in MIXTURE_METHODS:
+        raise ConfigError(
+            "frames",
+            f"a {config.method} run cannot be extended: its policies' stages are "
+            "shares of the budget; train it with the new budget instead.",
+        )
+    longer = dataclasses.replace(config, frames=frames)
+    longer.check()
+    dst = RunFolder(out)
+    if (dst.path / RunFolder.CONFIG).is_file():
+        if config_from_dict(dst.read_config()) != longer:
+            raise FileExistsError(f"{dst.path} holds another run.")
+        if dst.is_finished():
+            return dst.read_metrics()
+        return train(
+            longer, dst.path, resume=True, stop_after_batches=stop_after_batches
+        )
+    mid_run = src.checkpoint_paths()[:-1]  # the last one is the end of training
+    if not mid_run:
+        raise FileNotFoundError(
+            f"{src.path} keeps no checkpoint before its final one: train the "
+            "longer run from scratch."
+        )
+    start = mid_run[-1]
+    dst.check_new()
+    stage = dst.path.with_name(dst.path.name + ".extending")
+    if stage.exists():
+        shutil.rmtree(stage)
+    (stage / "checkpoints").mkdir(parents=True)
+    for path in src.checkpoints.iterdir():
+        if path.suffix == ".pt" and _frames_of(path) <= _frames_of(start):
+            shutil.copy2(path, stage / "checkpoints" / path.name)
+    if src.logs.is_dir():
+        shutil.copytree(src.logs, stage / "logs")
+    write_json(stage / RunFolder.CONFIG, longer.to_dict())
+    if dst.path.exists():
+        dst.path.rmdir()  # check_new made it (empty)
+    os.replace(stage, dst.path)
+    return train(longer, dst.path, resume=True, stop_after_batches=stop_after_batches)
+
+
+def _frames_of(path: Path) -> int:
+    """The frame count in a checkpoint's name (``*frames_<N>.pt``)."""
+    return int(path.stem.rsplit("_", 1)[-1])
 
 
 def load_policy(
