@@ -378,3 +378,63 @@ def test_thought_experiment_is_delegated(tmp_path, capsys):
     assert (config["policies"], config["trials"], config["steps"]) == (["random"], 2, 5)
     metrics = json.loads((out / "metrics.json").read_text())
     assert list(metrics) == ["random"] and metrics["random"]["final_distance_mean"] > 0
+
+
+def test_train_extend_from(tiny_run, tmp_path, capsys):
+    """The finished 200-frame run continued to 300 frames is the 300-frame
+    run from scratch; other options and a budget not above it are one line."""
+    out = tmp_path / "longer"
+    argv = ["train", "--extend-from", str(tiny_run), "--frames", "300"]
+    assert main([*argv, "--out", str(out)]) == 0
+    ref = tmp_path / "scratch"
+    longer = [a if a != "200" else "300" for a in TINY]
+    assert main(["train", *longer, "--checkpoint-every", "100", "--out", str(ref)]) == 0
+    timing = {"train_seconds", "eval_seconds", "frames_per_second"}
+    got, want = (
+        {
+            k: v
+            for k, v in json.loads((d / "metrics.json").read_text()).items()
+            if k not in timing
+        }
+        for d in (out, ref)
+    )
+    assert got == want and got["frames"] == 300
+    capsys.readouterr()
+    assert main([*argv, "--out", str(tmp_path / "x"), "--seed", "3"]) == 2
+    assert (
+        "--extend-from: takes only --frames and --out, not ['--seed']"
+        in one_error_line(capsys)
+    )
+    assert (
+        main(
+            [
+                "train",
+                "--extend-from",
+                str(tiny_run),
+                "--frames",
+                "200",
+                "--out",
+                str(tmp_path / "y"),
+            ]
+        )
+        == 2
+    )
+    assert (
+        "argument --frames: must be an integer above the source run's 200"
+        in one_error_line(capsys)
+    )
+    assert (
+        main(
+            [
+                "train",
+                "--extend-from",
+                str(tmp_path / "nothing"),
+                "--frames",
+                "300",
+                "--out",
+                str(tmp_path / "z"),
+            ]
+        )
+        == 2
+    )
+    assert "argument --extend-from:" in one_error_line(capsys)

@@ -42,6 +42,7 @@ from torchrl_maxconddiv.trainers import (
     config_from_dict,
     default_config,
     evaluate_run,
+    extend,
     train,
 )
 from torchrl_maxconddiv.trainers.collectors import CollectorWorkerError
@@ -229,6 +230,14 @@ def _parser() -> _Parser:
         "--resume",
         action="store_true",
         help="continue the unfinished run in --out from its last checkpoint",
+    )
+    train_p.add_argument(
+        "--extend-from",
+        type=Path,
+        default=None,
+        metavar="RUN",
+        help="continue the finished run RUN to --frames into --out: the run "
+        "its config gives with --frames from scratch (no other option)",
     )
     train_p.add_argument(
         "--quiet", action="store_true", default=None, help="no progress output"
@@ -503,6 +512,8 @@ def _option_name(field: str) -> str:
 
 
 def _train(args: argparse.Namespace) -> int:
+    if args.extend_from is not None:
+        return _extend(args)
     explicit = _explicit(args)
     method = args.method or "maxconddiv"
     env = explicit.get("env", "mountaincar")
@@ -551,6 +562,37 @@ def _train(args: argparse.Namespace) -> int:
         )
         return 130
     _print_metrics(metrics, folder.path / RunFolder.METRICS)
+    return 0
+
+
+def _extend(args: argparse.Namespace) -> int:
+    """``train --extend-from RUN --frames M --out DIR``."""
+    others = sorted(set(_explicit(args)) - {"frames"})
+    if args.set or args.resume or args.method or others:
+        extra = [f"--{k.replace('_', '-')}" for k in others]
+        extra += ["--set"] * bool(args.set) + ["--resume"] * bool(args.resume)
+        extra += ["--method"] * bool(args.method)
+        _fail(
+            "train",
+            f"argument --extend-from: takes only --frames and --out, not {extra}",
+        )
+    if args.frames is None or args.out is None:
+        _fail("train", "argument --extend-from: needs --frames and --out")
+    try:
+        metrics = extend(args.extend_from, args.out, args.frames)
+    except ConfigError as exc:
+        _fail("train", f"argument {_option_name(exc.field)}: {exc.reason}")
+    except FileNotFoundError as exc:
+        _fail("train", f"argument --extend-from: {exc}")
+    except FileExistsError as exc:
+        _fail("train", f"argument --out: {exc}")
+    except KeyboardInterrupt:
+        print(
+            f"{PROG} train: interrupted; continue with the same command",
+            file=sys.stderr,
+        )
+        return 130
+    _print_metrics(metrics, Path(args.out) / RunFolder.METRICS)
     return 0
 
 
