@@ -188,7 +188,10 @@ def make_train_env(
     when it is attached; ``RNDTransform`` only updates its statistics in
     training mode).
     """
-    health = {"terminate_when_unhealthy": config.terminate_when_unhealthy}
+    # (passed only when set: gym_env_args' own default otherwise)
+    health = (
+        {"terminate_when_unhealthy": True} if config.terminate_when_unhealthy else {}
+    )
     factory = functools.partial(ResumableEnv, config.env, **health)
     per_env = [{"index": i} for i in range(config.num_envs)]
     if config.env_backend == "vector":
