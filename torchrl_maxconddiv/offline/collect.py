@@ -83,6 +83,17 @@ def _chunks(folder: Path) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
+def _publish(rows: TensorDictBase, tmp: Path, final: Path) -> None:
+    """Write ``rows`` as the memory-mapped chunk ``final`` atomically: into
+    ``tmp`` first, then one rename; a stale ``tmp`` or ``final`` (a run killed
+    or repeated) is dropped first."""
+    for old in (tmp, final):
+        if old.exists():
+            shutil.rmtree(old)
+    rows.memmap(tmp)
+    os.replace(tmp, final)
+
+
 class _ChunkWriter:
     """The ``on_batch`` hook: one memory-mapped chunk per batch, atomically.
 
@@ -102,12 +113,11 @@ class _ChunkWriter:
             for count, path in _chunks(self.folder):
                 if count >= frames:
                     shutil.rmtree(path)
-        rows = transitions_of(batch, self.env)
-        tmp = self.folder / f".tmp-{frames:012d}"
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        rows.memmap(tmp)
-        os.replace(tmp, self.folder / f"{_CHUNK}{frames:012d}")
+        _publish(
+            transitions_of(batch, self.env),
+            self.folder / f".tmp-{frames:012d}",
+            self.folder / f"{_CHUNK}{frames:012d}",
+        )
 
 
 class _RolloutWriter:
@@ -129,13 +139,11 @@ class _RolloutWriter:
             ("next", "reward"),
             first_env_index=self.num_envs + index,
         )
-        tmp = self.folder / f".tmp-{index:04d}"
-        final = self.folder / f"{_ROLLOUT}{index:04d}"
-        for old in (tmp, final):
-            if old.exists():
-                shutil.rmtree(old)
-        rows.memmap(tmp)
-        os.replace(tmp, final)
+        _publish(
+            rows,
+            self.folder / f".tmp-{index:04d}",
+            self.folder / f"{_ROLLOUT}{index:04d}",
+        )
 
 
 def _rollouts(folder: Path, frames: int) -> list[Path]:
