@@ -85,6 +85,28 @@ def test_an_unknown_baseline_is_named_before_training(tmp_path):
     assert not any(tmp_path.iterdir())
 
 
+@pytest.mark.parametrize(
+    "bad, match", [({"bogus": 1}, "bogus"), ({"gamma": 2.0}, "gamma")]
+)
+def test_options_the_swept_method_refuses_stop_before_the_baseline(
+    tmp_path, bad, match
+):
+    # the baseline (random) has neither key: it would train first, then the
+    # first point would fail
+    with pytest.raises(ValueError, match=match):
+        sweep(
+            "maze",
+            [1.0],
+            [6],
+            [0],
+            tmp_path,
+            baseline="random",
+            options={**TINY, **bad},
+            progress=None,
+        )
+    assert not any(tmp_path.iterdir())
+
+
 def test_a_second_call_reads_finished_points(tmp_path, monkeypatch):
     sweep("maze", [1.0], [6], [0], tmp_path, options=TINY, progress=None)
     calls = []

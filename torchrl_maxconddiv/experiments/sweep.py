@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from torchrl_maxconddiv.experiments.compare import compare, parse_method
-from torchrl_maxconddiv.trainers import config_class
+from torchrl_maxconddiv.trainers import config_class, default_config
 from torchrl_maxconddiv.trainers.run_folder import atomic_write
 
 __all__ = [
@@ -134,6 +134,12 @@ def sweep(
             raise ValueError(f"baseline: {reason}") from None
         fields = {f.name for f in dataclasses.fields(config_class(env, base_method))}
         base_options = {k: v for k, v in options.items() if k in fields}
+    points = [(float(s), int(w)) for s in sigmas for w in widths]
+    for sigma, width in points:  # every point's options valid before any run
+        for seed in seeds:
+            default_config(
+                env, method, seed=seed, **options, sigma=sigma, tau=width // 2
+            ).check()
     say = progress or (lambda line: None)
     if baseline is not None:
         say(f"[baseline] {baseline}")
@@ -145,7 +151,6 @@ def sweep(
             options=base_options,  # those of its config
             progress=progress,
         )
-    points = [(float(s), int(w)) for s in sigmas for w in widths]
     for i, (sigma, width) in enumerate(points, 1):
         say(f"[point {i}/{len(points)}] sigma {sigma:g}, 2 tau {width}")
         compare(
