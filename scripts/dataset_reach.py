@@ -19,30 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from torchrl_maxconddiv.envs.maze import GOAL, LAYOUT_WALLS, MOVES, START
+from torchrl_maxconddiv.envs.factory import ENV_FACTS
+from torchrl_maxconddiv.envs.maze import GOAL, LAYOUT_WALLS, START, path_lengths
 from torchrl_maxconddiv.offline.dataset import load_transitions, read_metadata
 
-#: The layout of each grid-world env name.
-LAYOUTS = {"maze": "maze", "maze_loops": "loops", "open_grid": "open"}
-
-
-def goal_distances(walls: np.ndarray) -> np.ndarray:
-    """Moves from every free cell to the goal (``-1`` on walls): a
-    breadth-first search from the goal."""
-    distance = np.full(walls.shape, -1, dtype=np.int64)
-    distance[GOAL] = 0
-    frontier = [GOAL]
-    while frontier:
-        following = []
-        for row, col in frontier:
-            for d_row, d_col in MOVES:
-                cell = (row + d_row, col + d_col)
-                inside = 0 <= cell[0] < walls.shape[0] and 0 <= cell[1] < walls.shape[1]
-                if inside and not walls[cell] and distance[cell] < 0:
-                    distance[cell] = distance[row, col] + 1
-                    following.append(cell)
-        frontier = following
-    return distance
+#: The grid worlds (a maze layout each).
+GRID_ENVS = sorted(name for name, facts in ENV_FACTS.items() if facts.layout)
 
 
 def reach(dataset: Path, distance: np.ndarray) -> dict:
@@ -87,11 +69,11 @@ def markdown(env: str, start_distance: int, free: int, rows: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("table4_dir", type=Path)
-    parser.add_argument("--env", default="maze", choices=sorted(LAYOUTS))
+    parser.add_argument("--env", default="maze", choices=GRID_ENVS)
     parser.add_argument("--out", type=Path, default=Path("results/table4"))
     args = parser.parse_args(argv)
-    walls = LAYOUT_WALLS[LAYOUTS[args.env]]
-    distance = goal_distances(walls)
+    walls = LAYOUT_WALLS[ENV_FACTS[args.env].layout]
+    distance = path_lengths(walls, GOAL)  # moves are symmetric: to the goal
     folders = sorted((args.table4_dir / args.env).glob("*-seed*/dataset"))
     if not folders:
         parser.error(f"no dataset under {args.table4_dir / args.env}")

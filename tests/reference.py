@@ -96,3 +96,29 @@ def window_joint_rewards(obs, action, next_obs, done, tau, sigma, sigma_y=None):
         return joint_csd_reference(xf, yf, xc, yc, sigma, sigma_y)
 
     return windowed(divergence, obs, action, next_obs, done, tau)
+
+
+def relaxed_distances(walls: np.ndarray, source: tuple[int, int]) -> np.ndarray:
+    """Moves from ``source`` to every cell by Bellman-Ford relaxation until
+    nothing changes (``inf``: a wall or unreachable): the plain formula
+    ``d(c) = min(d(c), d(c') + 1)`` over the free neighbours ``c'``."""
+    size = walls.shape[0]
+    dist = np.full(walls.shape, np.inf)
+    dist[source] = 0.0
+    changed = True
+    while changed:
+        changed = False
+        for row in range(size):
+            for col in range(size):
+                if walls[row, col]:
+                    continue
+                for d_row, d_col in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+                    r, c = row + d_row, col + d_col
+                    if (
+                        0 <= r < size
+                        and 0 <= c < size
+                        and dist[r, c] + 1 < dist[row, col]
+                    ):
+                        dist[row, col] = dist[r, c] + 1
+                        changed = True
+    return dist

@@ -1,4 +1,4 @@
-"""``scripts/dataset_reach.py``: distances to the goal and what a dataset reaches."""
+"""``scripts/dataset_reach.py``: what a grid-world dataset reaches."""
 
 from __future__ import annotations
 
@@ -6,37 +6,16 @@ import importlib.util
 import json
 from pathlib import Path
 
-import numpy as np
 import torch
 from tensordict import TensorDict
 
-from torchrl_maxconddiv.envs.maze import GOAL, LAYOUT_WALLS, START, shortest_path_length
+from torchrl_maxconddiv.envs.maze import GOAL
 from torchrl_maxconddiv.offline.dataset import write_dataset
 
 _PATH = Path(__file__).parents[1] / "scripts" / "dataset_reach.py"
 _spec = importlib.util.spec_from_file_location("dataset_reach", _PATH)
 reach_script = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(reach_script)
-
-
-def test_distances_on_the_open_grid_are_manhattan():
-    distance = reach_script.goal_distances(LAYOUT_WALLS["open"])
-    rows, cols = np.indices(distance.shape)
-    assert (distance == abs(rows - GOAL[0]) + abs(cols - GOAL[1])).all()
-
-
-def test_distances_in_the_mazes_agree_with_a_search_from_the_start():
-    rng = np.random.default_rng()
-    for layout in ("maze", "loops"):
-        walls = LAYOUT_WALLS[layout]
-        distance = reach_script.goal_distances(walls)
-        assert (distance[walls] == -1).all() and (distance[~walls] >= 0).all()
-        free = np.argwhere(~walls)
-        for row, col in free[rng.choice(len(free), size=5, replace=False)]:
-            # the package's own BFS, from the cell to the goal
-            expected = shortest_path_length(walls, start=(row, col))
-            assert distance[row, col] == expected
-        assert distance[START] == shortest_path_length(walls)
 
 
 def _walk(cells):
@@ -62,7 +41,6 @@ def _walk(cells):
 
 
 def test_a_dataset_reports_its_cells_and_its_closest_approach(tmp_path):
-    walls = LAYOUT_WALLS["open"]
     cells = [(3, 3), (3, 2), (2, 2), (2, 1), (2, 2), (1, 2)]
     folder = tmp_path / "t4" / "open_grid" / "maxconddiv+split=newest-seed3" / "dataset"
     write_dataset(
@@ -79,6 +57,6 @@ def test_a_dataset_reports_its_cells_and_its_closest_approach(tmp_path):
     assert row["fewest_moves_to_goal"] == min(manhattan) == 33
     assert row["method"] == "maxconddiv:split=newest" and row["seed"] == 3
     assert row["transitions"] == len(cells) - 1
-    assert out["start_moves_to_goal"] == 38 and not walls.any()
+    assert out["start_moves_to_goal"] == 38 and out["free_cells"] == 400
     saved = json.loads((tmp_path / "o" / "open_grid_reach.json").read_text())
     assert saved == out

@@ -11,10 +11,17 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from reference import relaxed_distances
 from tensordict import TensorDict
 
 from torchrl_maxconddiv.envs import LAYOUT_WALLS, MAZE_WALLS
-from torchrl_maxconddiv.envs.maze import GOAL, MOVES, START, shortest_path_length
+from torchrl_maxconddiv.envs.maze import (
+    GOAL,
+    MOVES,
+    START,
+    path_lengths,
+    shortest_path_length,
+)
 from torchrl_maxconddiv.offline import (
     evaluate_return,
     optimal_task_return,
@@ -24,32 +31,6 @@ from torchrl_maxconddiv.offline.dataset import goal_transitions
 from torchrl_maxconddiv.offline.run import normalized
 from torchrl_maxconddiv.offline.table4 import summarize_table4
 from torchrl_maxconddiv.trainers import ConfigError
-
-
-def relaxed_distances(walls: np.ndarray, source: tuple[int, int]) -> np.ndarray:
-    """Moves from ``source`` to every cell by Bellman-Ford relaxation until
-    nothing changes (``inf``: a wall or unreachable): the plain formula
-    ``d(c) = min(d(c), d(c') + 1)`` over the free neighbours ``c'``."""
-    size = walls.shape[0]
-    dist = np.full(walls.shape, np.inf)
-    dist[source] = 0.0
-    changed = True
-    while changed:
-        changed = False
-        for row in range(size):
-            for col in range(size):
-                if walls[row, col]:
-                    continue
-                for d_row, d_col in MOVES:
-                    r, c = row + d_row, col + d_col
-                    if (
-                        0 <= r < size
-                        and 0 <= c < size
-                        and dist[r, c] + 1 < dist[row, col]
-                    ):
-                        dist[row, col] = dist[r, c] + 1
-                        changed = True
-    return dist
 
 
 @settings(max_examples=60, deadline=None)
@@ -78,6 +59,34 @@ def test_shortest_path_length_is_the_relaxed_distance(size, density, seed):
 def test_layouts_match_the_relaxed_distance(layout):
     walls = LAYOUT_WALLS[layout]
     assert shortest_path_length(walls) == relaxed_distances(walls, START)[GOAL]
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    size=st.integers(2, 7),
+    density=st.floats(0.0, 0.6),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_path_lengths_are_the_relaxed_distances_everywhere(size, density, seed):
+    rng = np.random.default_rng(seed)
+    walls = rng.random((size, size)) < density
+    free = np.argwhere(~walls)
+    if len(free) == 0:
+        return
+    source = tuple(int(v) for v in free[rng.integers(len(free))])
+    expected = relaxed_distances(walls, source)
+    got = path_lengths(walls, source)
+    assert got.dtype == np.int64
+    assert ((got < 0) == np.isinf(expected)).all()
+    assert (got[got >= 0] == expected[~np.isinf(expected)]).all()
+
+
+@pytest.mark.parametrize("layout", ["maze", "loops", "open"])
+def test_layouts_distance_maps_from_the_goal(layout):
+    walls = LAYOUT_WALLS[layout]
+    got, expected = path_lengths(walls, GOAL), relaxed_distances(walls, GOAL)
+    assert ((got < 0) == np.isinf(expected)).all()
+    assert (got[got >= 0] == expected[~np.isinf(expected)]).all()
 
 
 def test_walls_and_off_grid_cells_are_named():

@@ -33,6 +33,7 @@ __all__ = [
     "layout_to_text",
     "make_loop_walls",
     "make_maze_walls",
+    "path_lengths",
     "shortest_path_length",
 ]
 
@@ -190,13 +191,44 @@ def make_loop_walls(
     return out
 
 
+def path_lengths(walls: np.ndarray, source: tuple[int, int]) -> np.ndarray:
+    """The fewest moves (:data:`MOVES`) between ``source`` and every cell of
+    ``walls`` (moves are symmetric, so to and from are the same): a
+    breadth-first search over the free cells; ``-1`` on walls and on cells
+    that cannot be reached. ``int64``, shaped like ``walls``.
+
+    Examples:
+        >>> path_lengths(np.zeros((3, 3), dtype=bool), (0, 0))[2]
+        array([2, 3, 4])
+    """
+    size = walls.shape[0]
+    distance = np.full(walls.shape, -1, dtype=np.int64)
+    distance[source] = 0
+    frontier = [tuple(source)]
+    while frontier:
+        following = []
+        for row, col in frontier:
+            for d_row, d_col in MOVES:
+                cell = (row + d_row, col + d_col)
+                if (
+                    0 <= cell[0] < size
+                    and 0 <= cell[1] < size
+                    and not walls[cell]
+                    and distance[cell] < 0
+                ):
+                    distance[cell] = distance[row, col] + 1
+                    following.append(cell)
+        frontier = following
+    return distance
+
+
 def shortest_path_length(
     walls: np.ndarray,
     start: tuple[int, int] = START,
     goal: tuple[int, int] | None = None,
 ) -> int:
     """The fewest moves (:data:`MOVES`) from ``start`` to ``goal`` (default the
-    far corner) through the free cells of ``walls``: a breadth-first search.
+    far corner) through the free cells of ``walls`` (:func:`path_lengths`).
 
     Raises ``ValueError`` if ``start`` or ``goal`` is a wall or off the grid, or
     if ``goal`` cannot be reached.
@@ -211,25 +243,10 @@ def shortest_path_length(
     for name, (row, col) in (("start", start), ("goal", goal)):
         if not (0 <= row < size and 0 <= col < size) or walls[row, col]:
             raise ValueError(f"{name} {(row, col)} is not a free cell of the grid.")
-    distance = {start: 0}
-    frontier = [start]
-    while frontier:
-        following = []
-        for row, col in frontier:
-            if (row, col) == goal:
-                return distance[(row, col)]
-            for d_row, d_col in MOVES:
-                cell = (row + d_row, col + d_col)
-                if (
-                    0 <= cell[0] < size
-                    and 0 <= cell[1] < size
-                    and not walls[cell]
-                    and cell not in distance
-                ):
-                    distance[cell] = distance[(row, col)] + 1
-                    following.append(cell)
-        frontier = following
-    raise ValueError(f"goal {goal} cannot be reached from start {start}.")
+    distance = int(path_lengths(walls, start)[goal])
+    if distance < 0:
+        raise ValueError(f"goal {goal} cannot be reached from start {start}.")
+    return distance
 
 
 MAZE_WALLS = make_maze_walls()
