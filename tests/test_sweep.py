@@ -107,6 +107,33 @@ def test_options_the_swept_method_refuses_stop_before_the_baseline(
     assert not any(tmp_path.iterdir())
 
 
+def test_summarize_only_tables_the_finished_points_and_trains_nothing(
+    tmp_path, monkeypatch
+):
+    sweep("maze", [1.0], [6], [0], tmp_path, options=TINY, progress=None)
+    trained = []
+    monkeypatch.setattr(compare_module, "train", lambda *a, **k: trained.append(a))
+    result = sweep(
+        "maze",
+        [1.0, 2.0],
+        [6, 8],
+        [0],
+        tmp_path,
+        options=TINY,
+        baseline="random",
+        progress=None,
+        summarize_only=True,
+    )
+    assert trained == []
+    assert [(r["sigma"], r["2tau"]) for r in result["points"]] == [(1.0, 6)]
+    assert result["finished_only"] and result["points_planned"] == 4
+    assert "baseline" not in result  # its runs never ran
+    assert not point_folder(tmp_path, 2.0, 8).exists()
+    saved = json.loads((tmp_path / "sweep.json").read_text())
+    assert saved["points_planned"] == 4
+    assert "1 of 4" in (tmp_path / "sweep.md").read_text()
+
+
 def test_a_second_call_reads_finished_points(tmp_path, monkeypatch):
     sweep("maze", [1.0], [6], [0], tmp_path, options=TINY, progress=None)
     calls = []

@@ -308,6 +308,12 @@ def _parser() -> _Parser:
         help="also run METHOD (e.g. random) at the same seeds and options: the "
         "table's reference (DIR/baseline-METHOD)",
     )
+    sweep_p.add_argument(
+        "--summarize",
+        action="store_true",
+        help="train nothing: write the table of the points finished so far "
+        "(a sweep still running)",
+    )
     _add_run_options(sweep_p, "of the runs (not sigma, tau)")
 
     eval_p = commands.add_parser(
@@ -645,6 +651,7 @@ def _sweep(args: argparse.Namespace) -> int:
             options=options,
             baseline=args.baseline,
             progress=progress,
+            summarize_only=args.summarize,
         ),
         Path(args.out) / "sweep.md",
         args.quiet,

@@ -80,6 +80,7 @@ def sweep(
     options: Mapping[str, Any] | None = None,
     baseline: str | None = None,
     progress: Callable[[str], None] | None = print,
+    summarize_only: bool = False,
 ) -> dict[str, Any]:
     """Runs ``method`` at every ``sigma`` x ``2 tau`` (``widths``) and seed.
 
@@ -99,6 +100,10 @@ def sweep(
             run first at the same seeds with the ``options`` its config has:
             the reference of the table (``summary["baseline"]``).
         progress (callable, optional): one line per grid point and per run.
+        summarize_only (bool): train nothing; write the table of the points
+            (and the baseline) whose comparison has finished, for a sweep
+            still running (``"finished_only": true`` in ``sweep.json``, the
+            count of points planned beside it). Defaults to ``False``.
 
     Returns:
         the summary (also ``<out>/sweep.json``).
@@ -140,6 +145,21 @@ def sweep(
             default_config(
                 env, method, seed=seed, **options, sigma=sigma, tau=width // 2
             ).check()
+    if summarize_only:
+        done = [p for p in points if (point_folder(out, *p) / "summary.json").exists()]
+        if baseline is not None and not (
+            (baseline_folder(out, baseline) / "summary.json").exists()
+        ):
+            baseline = None
+        return summarize_sweep(
+            out,
+            env=env,
+            method=method,
+            points=done,
+            seeds=seeds,
+            baseline=baseline,
+            planned=len(points),
+        )
     say = progress or (lambda line: None)
     if baseline is not None:
         say(f"[baseline] {baseline}")
@@ -174,9 +194,11 @@ def summarize_sweep(
     points: Sequence[tuple[float, int]],
     seeds: Sequence[int],
     baseline: str | None = None,
+    planned: int | None = None,
 ) -> dict[str, Any]:
     """Reads every point's ``summary.json`` (and the baseline's) and writes
-    the sweep's files."""
+    the sweep's files; with ``planned`` (the grid's size), the table says
+    that it holds the points finished so far."""
     out = Path(out)
     rows = []
     for sigma, width in points:
@@ -184,6 +206,8 @@ def summarize_sweep(
         row.update(_means(point_folder(out, sigma, width), method))
         rows.append(row)
     result = {"env": env, "method": method, "seeds": list(seeds), "points": rows}
+    if planned is not None:
+        result.update(finished_only=True, points_planned=planned)
     if baseline is not None:
         result["baseline"] = {
             "method": baseline,
@@ -257,6 +281,14 @@ def _markdown(result: Mapping[str, Any]) -> str:
         "cells over seeds [bootstrap 95 % interval]; kernel share (the share of "
         "off-diagonal kernel entries above 1e-3 in the training windows) below.",
         "",
+    ]
+    if result.get("finished_only"):
+        lines += [
+            f"The points finished so far: {len(rows)} of "
+            f"{result['points_planned']} (the sweep is still running).",
+            "",
+        ]
+    lines += [
         "| sigma \\ 2 tau | " + " | ".join(map(str, widths)) + " |",
         "|---|" + "---|" * len(widths),
     ]
