@@ -33,13 +33,23 @@ from torchrl_maxconddiv.offline.table4 import summarize_table4
 from torchrl_maxconddiv.trainers import ConfigError
 
 
+def _same_map(got: np.ndarray, expected: np.ndarray) -> bool:
+    """``path_lengths``' map (``-1`` unreachable) equals the reference's
+    (``inf`` unreachable)."""
+    reachable = ~np.isinf(expected)
+    return bool(
+        ((got >= 0) == reachable).all()
+        and (got[reachable] == expected[reachable]).all()
+    )
+
+
 @settings(max_examples=60, deadline=None)
 @given(
     size=st.integers(2, 7),
     density=st.floats(0.0, 0.6),
     seed=st.integers(0, 2**31 - 1),
 )
-def test_shortest_path_length_is_the_relaxed_distance(size, density, seed):
+def test_shortest_paths_are_the_relaxed_distances(size, density, seed):
     rng = np.random.default_rng(seed)
     walls = rng.random((size, size)) < density
     free = np.argwhere(~walls)
@@ -47,7 +57,10 @@ def test_shortest_path_length_is_the_relaxed_distance(size, density, seed):
         return
     i, j = rng.choice(len(free), 2, replace=False)
     start, goal = tuple(int(v) for v in free[i]), tuple(int(v) for v in free[j])
-    expected = relaxed_distances(walls, start)[goal]
+    distances = relaxed_distances(walls, start)
+    got = path_lengths(walls, start)
+    assert got.dtype == np.int64 and _same_map(got, distances)
+    expected = distances[goal]
     if math.isinf(expected):
         with pytest.raises(ValueError, match="cannot be reached"):
             shortest_path_length(walls, start, goal)
@@ -59,34 +72,7 @@ def test_shortest_path_length_is_the_relaxed_distance(size, density, seed):
 def test_layouts_match_the_relaxed_distance(layout):
     walls = LAYOUT_WALLS[layout]
     assert shortest_path_length(walls) == relaxed_distances(walls, START)[GOAL]
-
-
-@settings(max_examples=40, deadline=None)
-@given(
-    size=st.integers(2, 7),
-    density=st.floats(0.0, 0.6),
-    seed=st.integers(0, 2**31 - 1),
-)
-def test_path_lengths_are_the_relaxed_distances_everywhere(size, density, seed):
-    rng = np.random.default_rng(seed)
-    walls = rng.random((size, size)) < density
-    free = np.argwhere(~walls)
-    if len(free) == 0:
-        return
-    source = tuple(int(v) for v in free[rng.integers(len(free))])
-    expected = relaxed_distances(walls, source)
-    got = path_lengths(walls, source)
-    assert got.dtype == np.int64
-    assert ((got < 0) == np.isinf(expected)).all()
-    assert (got[got >= 0] == expected[~np.isinf(expected)]).all()
-
-
-@pytest.mark.parametrize("layout", ["maze", "loops", "open"])
-def test_layouts_distance_maps_from_the_goal(layout):
-    walls = LAYOUT_WALLS[layout]
-    got, expected = path_lengths(walls, GOAL), relaxed_distances(walls, GOAL)
-    assert ((got < 0) == np.isinf(expected)).all()
-    assert (got[got >= 0] == expected[~np.isinf(expected)]).all()
+    assert _same_map(path_lengths(walls, GOAL), relaxed_distances(walls, GOAL))
 
 
 def test_walls_and_off_grid_cells_are_named():
