@@ -169,6 +169,14 @@ class TestConfig:
         with pytest.raises(ConfigError, match="reward_obs"):
             config.check()
 
+    def test_the_dqns_scaled_reward_observations_run_remotely(self):
+        """The DQN's map of the box is fixed: no statistics to share."""
+        config = default_config(
+            "mountaincar", "maxconddiv", num_envs=2, collector="multi", workers=2
+        )
+        config.reward_obs = "scaled"
+        config.check()
+
     def test_cli_without_ray_names_the_option_and_the_extra(
         self, monkeypatch, tmp_path, capsys
     ):

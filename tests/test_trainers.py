@@ -904,6 +904,77 @@ class TestTabularQ:
         assert metrics["visited_free_cells"] == len(visited)
 
 
+class TestDQNScaledRewardObservations:
+    """``DQNConfig.reward_obs="scaled"``: the window divergence reads the
+    networks' map of the observation box to ``[-1, 1]``."""
+
+    @pytest.mark.parametrize("env_name", ["mountaincar", "maze"])
+    def test_the_reward_is_the_estimator_on_the_box_map(self, env_name):
+        import gymnasium as gym
+
+        from torchrl_maxconddiv.envs import env_facts
+
+        tau, sigma, steps = 4, 0.2, 40
+        rollouts = {}
+        for reward_obs in ("raw", "scaled"):
+            config = tiny_dqn(
+                env=env_name, num_envs=1, tau=tau, sigma=sigma, reward_obs=reward_obs
+            )
+            env = make_train_env(config)
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(3)
+                rollouts[reward_obs] = env.rollout(steps, break_when_any_done=False)[0]
+            env.close()
+        raw, scaled = rollouts["raw"], rollouts["scaled"]
+        # the policy's input and the env's data are those of the raw run
+        for key in ("observation", "observation_norm", "action"):
+            assert torch.equal(raw[key], scaled[key]), key
+        space = gym.make(env_facts(env_name).env_id).observation_space
+        mid = (space.high.astype(np.float64) + space.low) / 2
+        half = (space.high.astype(np.float64) - space.low) / 2
+
+        def box(obs):
+            return (obs.double().numpy() - mid) / half
+
+        done = scaled["next", "done"].squeeze(-1).numpy()
+        action = scaled["action"].double().numpy()
+        inputs = {
+            "scaled": (box(scaled["observation"]), box(scaled["next", "observation"])),
+            "raw": (
+                scaled["observation"].double().numpy(),
+                scaled["next", "observation"].double().numpy(),
+            ),
+        }
+        expected = {
+            name: window_rewards(s, action, s2, done, tau, sigma)
+            for name, (s, s2) in inputs.items()
+        }
+        for name, rollout in rollouts.items():
+            got = rollout["next", "intrinsic_reward"].double().reshape(-1).numpy()
+            np.testing.assert_allclose(got, expected[name], rtol=1e-5, atol=1e-8)
+        gap = np.abs(expected["scaled"] - expected["raw"]).max()
+        assert gap > 0.1 * np.abs(expected["raw"]).max() > 0
+
+    def test_the_regime_reads_the_box_map(self):
+        from torchrl_maxconddiv.trainers.rewards import make_reward
+        from torchrl_maxconddiv.trainers.train_env import make_probe_env
+
+        config = tiny_dqn(tau=6, sigma=0.7, reward_obs="scaled")
+        probe = make_probe_env(config)
+        reward = make_reward(config, probe)
+        probe.close()
+        assert reward.transform.observation_keys == ["observation_norm"]
+        assert reward.regime.observation_key == "observation_norm"
+
+    def test_a_run_trains_and_resumes_exactly(self, tmp_path):
+        config = tiny_dqn(reward_obs="scaled")
+        train(config, tmp_path / "whole")
+        run_killed_and_resumed(config, tmp_path / "resumed", kill_after=3)
+        assert_same_runs(
+            tmp_path / "whole", tmp_path / "resumed", ("policy", "loss", "optimizer")
+        )
+
+
 class TestConfig:
     @pytest.mark.parametrize(
         ("config", "field"),
@@ -917,6 +988,8 @@ class TestConfig:
             (tiny_dqn(hidden=()), "hidden"),
             (tiny_dqn(q_input="table"), "q_input"),
             (tiny_dqn(env="mountaincar", q_input="cell_onehot"), "q_input"),
+            (tiny_dqn(reward_obs="normalised"), "reward_obs"),
+            (tiny_dqn(method="rnd", reward_obs="scaled"), "reward_obs"),
             (tiny_dqn(logger="nope"), "logger"),
             (tiny_dqn(tau=0), "tau"),
             (tiny_ppo(env="maze"), "env"),

@@ -467,7 +467,7 @@ def check_collector(config: RunConfig) -> None:
             f"{config.collector!r} cannot run method {config.method!r} ({reason}); "
             f"use 'local' or one of {', '.join(REMOTE_METHODS)}.",
         )
-    if getattr(config, "reward_obs", "raw") == "scaled":
+    if getattr(config, "reward_obs", "raw") == "scaled" and config.algorithm == "ppo":
         raise ConfigError(
             "collector",
             f"{config.collector!r} cannot run reward_obs='scaled' (the env's "

@@ -53,6 +53,7 @@ from torchrl_maxconddiv.trainers.config import (
 )
 from torchrl_maxconddiv.trainers.loop import Algorithm, train_loop
 from torchrl_maxconddiv.trainers.mixture import build_mixture
+from torchrl_maxconddiv.trainers.obs_scaling import SCALED_REWARD_METHODS
 from torchrl_maxconddiv.trainers.train_env import policy_in_key
 
 __all__ = [
@@ -112,6 +113,13 @@ class DQNConfig(RunConfig):
     #: reset observation). 1: the current observation only. Needs
     #: ``q_input="coords"``.
     frame_stack: int = 1
+    #: The observations the window divergence (maxconddiv, maxjdiv, kl,
+    #: cmmd) sees: ``"raw"`` (as the env gives them, rounded) or ``"scaled"``
+    #: (the networks' ``"observation_norm"``: the env's observation box mapped
+    #: to ``[-1, 1]``, a fixed affine map, i.e. a kernel width of ``sigma``
+    #: times each coordinate's half-range in raw units; the paper does not
+    #: say which). The other rewards see the raw ones.
+    reward_obs: Literal["raw", "scaled"] = "raw"
     #: Epsilon-greedy: epsilon at the start, at the end, and the frames it takes
     #: to go (linearly) from one to the other.
     eps_init: float = 1.0
@@ -179,6 +187,13 @@ def check_dqn_config(config: DQNConfig) -> None:
             "frame_stack",
             f"stacks the scaled observations of q_input='coords', not "
             f"q_input={config.q_input!r}.",
+        )
+    check_choice("reward_obs", config.reward_obs, ("raw", "scaled"))
+    if config.reward_obs == "scaled" and config.method not in SCALED_REWARD_METHODS:
+        raise ConfigError(
+            "reward_obs",
+            f"'scaled' applies to {', '.join(SCALED_REWARD_METHODS)}, not "
+            f"{config.method!r}.",
         )
     for name in ("eps_init", "eps_end"):
         check_number(name, getattr(config, name), high=1.0, closed="[]")

@@ -10,7 +10,9 @@ checkpointed and evaluated with it); :class:`ScaleObservation` is the env
 transform that writes the same values into the rollout, before the intrinsic
 reward, when the reward is to see scaled observations
 (``PPOConfig.reward_obs="scaled"``). Both read one statistics object, so they
-never disagree.
+never disagree. (The DQN's networks read a fixed map of the observation box
+to ``[-1, 1]``, :data:`NORM_KEY`; ``DQNConfig.reward_obs="scaled"`` gives the
+reward that one.)
 """
 
 from __future__ import annotations
@@ -22,10 +24,22 @@ from torchrl.data import Unbounded
 from torchrl.envs import Transform
 from torchrl.envs.transforms.rnd import RunningMeanStd
 
-__all__ = ["SCALED_KEY", "ObservationScaler", "ScaleObservation", "scale_observation"]
+__all__ = [
+    "NORM_KEY",
+    "SCALED_KEY",
+    "SCALED_REWARD_METHODS",
+    "ObservationScaler",
+    "ScaleObservation",
+    "scale_observation",
+]
 
 #: Where the scaled observation is written.
 SCALED_KEY = "observation_scaled"
+#: Where the training env writes a bounded observation box mapped to
+#: ``[-1, 1]`` (the DQN's networks read it).
+NORM_KEY = "observation_norm"
+#: The rewards that ``reward_obs="scaled"`` can give scaled observations.
+SCALED_REWARD_METHODS = ("maxconddiv", "maxjdiv", "kl", "cmmd")
 
 
 def scale_observation(

@@ -78,6 +78,7 @@ from torchrl_maxconddiv.trainers.loop import Algorithm, train_loop
 from torchrl_maxconddiv.trainers.mixture import build_mixture
 from torchrl_maxconddiv.trainers.obs_scaling import (
     SCALED_KEY,
+    SCALED_REWARD_METHODS,
     ObservationScaler,
     ScaleObservation,
 )
@@ -94,10 +95,6 @@ __all__ = [
     "make_ppo_modules",
     "train_ppo",
 ]
-
-
-#: The rewards that ``reward_obs="scaled"`` can give scaled observations.
-SCALED_REWARD_METHODS = ("maxconddiv", "maxjdiv", "kl", "cmmd")
 
 
 @dataclass

@@ -37,7 +37,7 @@ from torchrl_maxconddiv.icm import ICMLoss, ICMModule, ICMTransform
 from torchrl_maxconddiv.knn_rewards import RE3Transform, RISETransform
 from torchrl_maxconddiv.rnd import make_rnd
 from torchrl_maxconddiv.trainers.config import METHODS, RunConfig
-from torchrl_maxconddiv.trainers.obs_scaling import SCALED_KEY
+from torchrl_maxconddiv.trainers.obs_scaling import NORM_KEY, SCALED_KEY
 from torchrl_maxconddiv.transforms import MaxCondDivTransform
 
 __all__ = [
@@ -213,11 +213,13 @@ def _dims(probe: EnvBase) -> tuple[int, int]:
 
 
 def _window_keys(config: RunConfig) -> dict[str, Any]:
-    """The window divergences' observation key: the scaled observation with
-    the paper PPO's ``reward_obs="scaled"``
-    (:class:`~torchrl_maxconddiv.trainers.obs_scaling.ScaleObservation`)."""
+    """The window divergences' observation key with ``reward_obs="scaled"``:
+    the paper PPO's scaled observation
+    (:class:`~torchrl_maxconddiv.trainers.obs_scaling.ScaleObservation`), the
+    DQN's map of the observation box to ``[-1, 1]`` (``"observation_norm"``)."""
     if getattr(config, "reward_obs", "raw") == "scaled":
-        return {"observation_keys": SCALED_KEY}
+        key = NORM_KEY if config.algorithm == "dqn" else SCALED_KEY
+        return {"observation_keys": key}
     return {}
 
 

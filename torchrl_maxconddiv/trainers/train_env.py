@@ -7,8 +7,9 @@ The training env (:func:`make_train_env`) is one batched env::
         ResumableVectorEnv(name, num_envs)  # make_env's gymnasium envs, or
         | SerialEnv | ParallelEnv(num_envs, ResumableEnv(name)),  # its GymEnvs
         Compose([DoubleToFloat], RoundTransform(2), [SplitPosition],
+                [ScaleObservation | ObservationNorm: reward_obs="scaled"],
                 <the intrinsic reward, replace_reward=True>,
-                RewardSum, StepCounter, ObservationNorm, [CatFrames]),
+                RewardSum, StepCounter, [ObservationNorm], [CatFrames]),
     )
 
 which computes what ``make_env(name)`` computes for each sub-env (the float
@@ -52,8 +53,8 @@ from torchrl_maxconddiv.envs import (
     make_env,
     position_transforms,
 )
-from torchrl_maxconddiv.trainers.config import RunConfig
-from torchrl_maxconddiv.trainers.obs_scaling import ScaleObservation
+from torchrl_maxconddiv.trainers.config import ConfigError, RunConfig
+from torchrl_maxconddiv.trainers.obs_scaling import NORM_KEY, ScaleObservation
 from torchrl_maxconddiv.trainers.rewards import make_reward
 from torchrl_maxconddiv.trainers.vector_env import ResumableVectorEnv
 from torchrl_maxconddiv.transforms import RoundTransform
@@ -152,7 +153,7 @@ def _observation_norm(probe: EnvBase) -> ObservationNorm | None:
         loc=(low + high) / 2,
         scale=(high - low) / 2,
         in_keys=["observation"],
-        out_keys=["observation_norm"],
+        out_keys=[NORM_KEY],
         standard_normal=True,
     )
 
@@ -181,7 +182,10 @@ def make_train_env(
     over the episode (``episode_intrinsic_reward``, ``episode_extrinsic_reward``)
     and ``StepCounter`` its length (``step_count``). Bounded observations (maze,
     MountainCar) are also given in ``[-1, 1]`` as ``"observation_norm"``, which
-    the networks read; ``"observation"`` stays as the env gives it. With a
+    the networks read; ``"observation"`` stays as the env gives it. The map
+    comes after the reward, or before it with a DQN's ``reward_obs="scaled"``
+    (the reward then reads ``"observation_norm"``; the paper PPO's
+    ``"scaled"`` puts its running scaling there instead). With a
     ``frame_stack`` > 1 (DQN, PPO), :func:`frame_stack` adds the last observations
     the networks read as ``"observation_stack"``. The reward
     transform is left in training mode (TorchRL puts a transform in eval mode
@@ -208,13 +212,25 @@ def make_train_env(
         discrete = env_facts(config.env).discrete
         transforms.append(RoundTransform(2, action_keys=[] if discrete else None))
     transforms += position_transforms(config.env, config.observe_position)
-    if getattr(config, "reward_obs", "raw") == "scaled":
+    norm = _observation_norm(probe)
+    scaled = getattr(config, "reward_obs", "raw") == "scaled"
+    if scaled and config.algorithm == "ppo":
         # the window divergence reads the PPO's scaled observations; the
         # policy's ObservationScaler shares (and updates) these statistics
         dim = probe.observation_spec["observation"].shape[-1]
         transforms.append(
             ScaleObservation(RunningMeanStd(shape=(dim,)), config.obs_clip)
         )
+    norm_first = scaled and config.algorithm == "dqn"
+    probe.close()
+    if norm_first:
+        # the window divergence reads the networks' [-1, 1] observations
+        if norm is None:
+            raise ConfigError(
+                "reward_obs",
+                f"'scaled' needs a bounded observation box; {config.env!r} has none.",
+            )
+        transforms.append(norm)
     transforms += [
         reward,
         RewardSum(
@@ -223,9 +239,7 @@ def make_train_env(
         ),
         StepCounter(),
     ]
-    norm = _observation_norm(probe)
-    probe.close()
-    if norm is not None:
+    if norm is not None and not norm_first:
         transforms.append(norm)
     stack = frame_stack(config, "observation" if norm is None else norm.out_keys[0])
     if stack is not None:
@@ -291,7 +305,7 @@ def policy_in_key(env: EnvBase) -> str:
     """The observation the networks read: ``"observation_stack"`` (frame
     stacking), else ``"observation_norm"``, if the env has it."""
     keys = env.observation_spec.keys()
-    for key in ("observation_stack", "observation_norm"):
+    for key in ("observation_stack", NORM_KEY):
         if key in keys:
             return key
     return "observation"
