@@ -484,3 +484,110 @@ def test_table4_runs_method_variants(tmp_path, capsys):
         assert main(bad_args) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "--methods" in err[0] and named in err[0], err
+
+
+class TestTermination:
+    """``terminate_when_unhealthy``: the explorers' env, the online
+    reference's and every evaluation's, recorded in the dataset."""
+
+    @staticmethod
+    def _recording(monkeypatch, module):
+        calls = []
+        real = module.make_env
+
+        def make_env(*args, **kwargs):
+            calls.append(kwargs.get("terminate_when_unhealthy", False))
+            return real(*args, **kwargs)
+
+        monkeypatch.setattr(module, "make_env", make_env)
+        return calls
+
+    @pytest.mark.parametrize("terminate", [False, True])
+    def test_the_online_reference_trains_and_scores_on_its_env(
+        self, tmp_path, monkeypatch, terminate
+    ):
+        import torchrl_maxconddiv.offline.online as online
+        import torchrl_maxconddiv.offline.run as run
+
+        train_calls = self._recording(monkeypatch, online)
+        eval_calls = self._recording(monkeypatch, run)
+        config = TestOnlineResume._config("hopper")
+        config.terminate_when_unhealthy = terminate
+        metrics = run_online(config, tmp_path / "run")
+        assert metrics["frames"] == 300
+        assert train_calls == [terminate]
+        assert eval_calls and set(eval_calls) == {terminate}
+
+    def test_a_terminating_env_ends_the_random_walk_early(self):
+        """What the option changes: the random policy's Hopper episodes end at
+        the fall (well before the 1,000-step limit), so their returns differ."""
+        import torchrl_maxconddiv.offline.run as run
+
+        ended = run.evaluate_return(
+            "hopper", None, 2, seed=3, terminate_when_unhealthy=True
+        )
+        full = run.evaluate_return("hopper", None, 2, seed=3)
+        assert ended != full
+
+    def test_the_offline_evaluation_reads_the_datasets_env(
+        self, collected, tmp_path, monkeypatch
+    ):
+        import shutil
+
+        import torchrl_maxconddiv.offline.run as run
+
+        root, _, _ = collected
+        dataset = tmp_path / "ds"
+        shutil.copytree(root / "ds", dataset)
+        meta_path = dataset / "metadata.json"
+        meta = json.loads(meta_path.read_text())
+        assert meta["terminate_when_unhealthy"] is False  # recorded by collect
+        meta["terminate_when_unhealthy"] = True
+        meta_path.write_text(json.dumps(meta))
+        seen = []
+
+        def evaluate_return(*args, terminate_when_unhealthy=False, **kwargs):
+            seen.append(terminate_when_unhealthy)
+            return [0.0]
+
+        monkeypatch.setattr(run, "evaluate_return", evaluate_return)
+        config = OfflineConfig(steps=4, eval_every=2, hidden=(8,), batch_size=8)
+        run_offline(dataset, config, tmp_path / "cql")
+        assert seen == [True, True]
+
+    def test_options_without_health_are_refused(self):
+        with pytest.raises(ConfigError) as info:
+            OnlineConfig(env="maze", terminate_when_unhealthy=True).check()
+        assert info.value.field == "terminate_when_unhealthy"
+
+    def test_a_run_saved_before_the_option_resumes(self, tmp_path):
+        config = TestOnlineResume._config("mountaincar")
+        assert run_online(config, tmp_path / "run", stop_after_batches=1) is None
+        saved = tmp_path / "run" / "config.json"
+        old = json.loads(saved.read_text())
+        del old["terminate_when_unhealthy"]
+        saved.write_text(json.dumps(old))
+        assert run_online(config, tmp_path / "run")["frames"] == 300
+
+    def test_a_finished_run_with_other_options_is_refused(self, tmp_path):
+        config = TestOnlineResume._config("mountaincar")
+        run_online(config, tmp_path / "run")
+        other = OnlineConfig(**{**config.__dict__, "lr": 1e-3})
+        with pytest.raises(FileExistsError, match="other options"):
+            run_online(other, tmp_path / "run")
+
+    def test_table4_refuses_a_dataset_of_the_other_env(self, collected, tmp_path):
+        import shutil
+
+        from torchrl_maxconddiv.offline.table4 import _check_env_options
+
+        root, _, _ = collected
+        _check_env_options(root / "ds", {})  # collected without termination
+        with pytest.raises(FileExistsError, match="terminate_when_unhealthy"):
+            _check_env_options(root / "ds", {"terminate_when_unhealthy": True})
+        old = tmp_path / "old"
+        shutil.copytree(root / "ds", old)
+        meta = json.loads((old / "metadata.json").read_text())
+        del meta["terminate_when_unhealthy"]  # written before the key
+        (old / "metadata.json").write_text(json.dumps(meta))
+        _check_env_options(old, {})

@@ -182,6 +182,12 @@ def add_commands(commands: Any) -> None:
     n.add_argument("--out", type=Path, required=True, metavar="DIR")
     n.add_argument("--seed", type=_seed, default=0, metavar="S")
     n.add_argument("--eval-episodes", type=_positive, default=None, metavar="E")
+    n.add_argument(
+        "--terminate-when-unhealthy",
+        action="store_true",
+        help="MuJoCo: a fall ends the episode (the standard task), in training "
+        "and evaluation",
+    )
 
     t = commands.add_parser(
         "table4",
@@ -217,6 +223,12 @@ def add_commands(commands: Any) -> None:
         "--small",
         action="store_true",
         help="small networks and quick evaluations (a smoke run)",
+    )
+    t.add_argument(
+        "--terminate-when-unhealthy",
+        action="store_true",
+        help="MuJoCo: a fall ends the episode (the standard task), in the "
+        "explorers' runs, the online reference and every evaluation",
     )
     t.add_argument("--out", type=Path, required=True, metavar="DIR")
     t.add_argument("--quiet", action="store_true")
@@ -330,6 +342,8 @@ def _online(args: argparse.Namespace) -> int:
         options = {}
         if args.eval_episodes is not None:
             options["eval_episodes"] = args.eval_episodes
+        if args.terminate_when_unhealthy:
+            options["terminate_when_unhealthy"] = True
         config = OnlineConfig(
             env=args.env,
             algo=args.algo,
@@ -363,6 +377,9 @@ def _table4(args: argparse.Namespace) -> int:
             offline["eval_episodes"] = online["eval_episodes"] = args.eval_episodes
         if args.quiet:
             collect_options["progress_every"] = 0
+        if args.terminate_when_unhealthy:
+            collect_options["terminate_when_unhealthy"] = True
+            online["terminate_when_unhealthy"] = True
         if args.summarize:
             summarize_table4(
                 args.out,

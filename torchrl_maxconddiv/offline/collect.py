@@ -210,6 +210,7 @@ def _info(config, source: str, frames: int, **extra: Any) -> dict[str, Any]:
         **extra,
         "reward": REWARD_NOTE,
         "rounding": config.rounding,
+        "terminate_when_unhealthy": config.terminate_when_unhealthy,
         "num_envs": config.num_envs,
         "explorer_config": config.to_dict(),
         **code_version(),

@@ -54,6 +54,7 @@ from torchrl_maxconddiv.offline.learners import Normalize, make_mlp, make_qvalue
 from torchrl_maxconddiv.offline.run import evaluate_return
 from torchrl_maxconddiv.trainers.config import (
     ConfigError,
+    check_bool,
     check_choice,
     check_int,
     check_number,
@@ -101,6 +102,10 @@ class OnlineConfig:
     eval_every: int | None = None
     #: The paper's two-decimal observation noise, as in the datasets.
     rounding: bool = True
+    #: MuJoCo: a fall ends the episode (gymnasium's default, the standard
+    #: task), in training and evaluation; ``False`` (the package's MuJoCo
+    #: default): episodes run to their time limit.
+    terminate_when_unhealthy: bool = False
     seed: int = 0
     threads: int = 1
     #: Env steps between two checkpoints (``checkpoint.pt``, at the first
@@ -136,6 +141,12 @@ class OnlineConfig:
         check_number("eps_end", self.eps_end, high=1.0, closed="[]")
         check_int("eps_decay_frames", self.eps_decay_frames, 1)
         check_int("eval_episodes", self.eval_episodes, 1)
+        check_bool("terminate_when_unhealthy", self.terminate_when_unhealthy)
+        if self.terminate_when_unhealthy and not env_facts(self.env).has_health:
+            raise ConfigError(
+                "terminate_when_unhealthy",
+                f"{self.env} has no health to end an episode on.",
+            )
         if self.eval_every is not None:
             check_int("eval_every", self.eval_every, 1)
         check_int("seed", self.seed, 0)
@@ -217,14 +228,14 @@ def run_online(
     """
     config.check()
     out = Path(out)
-    if (out / "metrics.json").is_file():
-        return json.loads((out / "metrics.json").read_text())
     saved = out / "config.json"
-    if saved.is_file() and json.loads(saved.read_text()) != _json_config(config):
+    if saved.is_file() and not _same_options(json.loads(saved.read_text()), config):
         raise FileExistsError(
             f"{out} holds an online run with other options: remove it, or run "
             "with the same options to resume it."
         )
+    if (out / "metrics.json").is_file():
+        return json.loads((out / "metrics.json").read_text())
     out.mkdir(parents=True, exist_ok=True)
     write_json(saved, dataclasses.asdict(config))
     threads = torch.get_num_threads()
@@ -238,6 +249,13 @@ def run_online(
 def _json_config(config: OnlineConfig) -> dict[str, Any]:
     """The options as ``config.json`` reads back (tuples as lists)."""
     return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def _same_options(saved: dict[str, Any], config: OnlineConfig) -> bool:
+    """Whether a saved ``config.json`` is ``config``'s; a field it lacks (a
+    run written before the field existed) counts as its default."""
+    defaults = _json_config(OnlineConfig())
+    return {**defaults, **saved} == _json_config(config)
 
 
 def _load_checkpoint(path: Path) -> dict[str, Any] | None:
@@ -256,8 +274,15 @@ def _train(
     config: OnlineConfig, out: Path, progress, stop_after_batches: int | None
 ) -> dict[str, Any] | None:
     torch.manual_seed(config.seed)
+    health = (
+        {"terminate_when_unhealthy": True} if config.terminate_when_unhealthy else {}
+    )
     env = make_env(
-        config.env, seed=config.seed, rounding=config.rounding, maxconddiv=False
+        config.env,
+        seed=config.seed,
+        rounding=config.rounding,
+        maxconddiv=False,
+        **health,
     )
     build = _sac if config.resolved_algo == "sac" else _dqn
     eval_policy, policy, loss, terms, egreedy = build(config, env)
@@ -286,6 +311,7 @@ def _train(
             config.eval_episodes,
             seed=eval_seed,
             rounding=config.rounding,
+            terminate_when_unhealthy=config.terminate_when_unhealthy,
         )
         return sum(returns) / len(returns)
 
@@ -366,6 +392,7 @@ def _train(
         config.eval_episodes,
         seed=eval_seed,
         rounding=config.rounding,
+        terminate_when_unhealthy=config.terminate_when_unhealthy,
     )
     scores = [e["score"] for e in evaluations]
     metrics = {

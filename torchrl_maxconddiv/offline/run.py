@@ -62,12 +62,14 @@ def evaluate_return(
     *,
     seed: int,
     rounding: bool = True,
+    terminate_when_unhealthy: bool = False,
 ) -> list[float]:
     """The task return of ``episodes`` whole episodes of ``policy`` on ``env``.
 
-    On ``make_env(env, maxconddiv=False, rounding=rounding)`` seeded once with
-    ``seed``; ``policy`` (``None``: uniform random actions) acts
-    deterministically, under a forked torch RNG seeded with ``seed``. An
+    On ``make_env(env, maxconddiv=False, rounding=rounding,
+    terminate_when_unhealthy=...)`` (the MuJoCo envs end an episode at a fall
+    with it) seeded once with ``seed``; ``policy`` (``None``: uniform random
+    actions) acts deterministically, under a forked torch RNG seeded with ``seed``. An
     episode runs until the env says done (the time limits: MountainCar 500
     steps, the others 1,000). The return sums
     :func:`~torchrl_maxconddiv.offline.dataset.task_reward`.
@@ -79,7 +81,8 @@ def evaluate_return(
     repeat = 1
     if policy is not None and env_facts(env).grid_cells:
         episodes, repeat = 1, episodes
-    base = make_env(env, seed=None, rounding=rounding, maxconddiv=False)
+    health = {"terminate_when_unhealthy": True} if terminate_when_unhealthy else {}
+    base = make_env(env, seed=None, rounding=rounding, maxconddiv=False, **health)
     returns = []
     try:
         with (
@@ -207,6 +210,9 @@ def _train(meta, rows, buffer, config, out, reference, progress, stop_after_step
     every = config.evaluation_interval
     eval_seed = config.seed + EVAL_SEED_OFFSET
     rounding = bool(meta.get("rounding", True))
+    # the explorer's env: a dataset collected with falls ending episodes is
+    # evaluated so too (datasets written before this key: no termination)
+    terminate = bool(meta.get("terminate_when_unhealthy", False))
     start, step = time.perf_counter(), learner.steps_done
     done_this_call = 0
     while step < config.steps:
@@ -219,6 +225,7 @@ def _train(meta, rows, buffer, config, out, reference, progress, stop_after_step
                 config.eval_episodes,
                 seed=eval_seed,
                 rounding=rounding,
+                terminate_when_unhealthy=terminate,
             )
             score = sum(returns) / len(returns)
             elapsed = seconds + time.perf_counter() - start

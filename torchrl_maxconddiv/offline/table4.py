@@ -183,7 +183,11 @@ def table4(
             for seed in seeds:
                 folder = out / env / run_name(label, seed)
                 dataset = folder / "dataset"
-                if not _is_dataset(dataset):
+                if _is_dataset(dataset):
+                    _check_env_options(
+                        dataset, {**dict(collect_options or {}), **overrides}
+                    )
+                else:
                     say(f"{env}: collect {label} seed {seed}")
                     collect(
                         env,
@@ -219,6 +223,18 @@ def _is_dataset(folder: Path) -> bool:
     except DatasetError:
         return False
     return True
+
+
+def _check_env_options(dataset: Path, options: Mapping[str, Any]) -> None:
+    """A dataset already in ``out`` must come from the env asked for (a
+    dataset written before the key was recorded ran without termination)."""
+    wanted = bool(options.get("terminate_when_unhealthy", False))
+    held = bool(read_metadata(dataset).get("terminate_when_unhealthy", False))
+    if held != wanted:
+        raise FileExistsError(
+            f"{dataset} was collected with terminate_when_unhealthy={held}, this "
+            f"table asks for {wanted}: use another --out."
+        )
 
 
 def _read_json(path: Path) -> dict[str, Any]:
