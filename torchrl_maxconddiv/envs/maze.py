@@ -201,7 +201,7 @@ def path_lengths(walls: np.ndarray, source: tuple[int, int]) -> np.ndarray:
         >>> path_lengths(np.zeros((3, 3), dtype=bool), (0, 0))[2]
         array([2, 3, 4])
     """
-    size = walls.shape[0]
+    rows, cols = walls.shape
     distance = np.full(walls.shape, -1, dtype=np.int64)
     distance[source] = 0
     frontier = [tuple(source)]
@@ -211,8 +211,8 @@ def path_lengths(walls: np.ndarray, source: tuple[int, int]) -> np.ndarray:
             for d_row, d_col in MOVES:
                 cell = (row + d_row, col + d_col)
                 if (
-                    0 <= cell[0] < size
-                    and 0 <= cell[1] < size
+                    0 <= cell[0] < rows
+                    and 0 <= cell[1] < cols
                     and not walls[cell]
                     and distance[cell] < 0
                 ):

@@ -274,15 +274,12 @@ def _train(
     config: OnlineConfig, out: Path, progress, stop_after_batches: int | None
 ) -> dict[str, Any] | None:
     torch.manual_seed(config.seed)
-    health = (
-        {"terminate_when_unhealthy": True} if config.terminate_when_unhealthy else {}
-    )
     env = make_env(
         config.env,
         seed=config.seed,
         rounding=config.rounding,
         maxconddiv=False,
-        **health,
+        terminate_when_unhealthy=config.terminate_when_unhealthy,
     )
     build = _sac if config.resolved_algo == "sac" else _dqn
     eval_policy, policy, loss, terms, egreedy = build(config, env)

@@ -69,8 +69,8 @@ def evaluate_return(
     On ``make_env(env, maxconddiv=False, rounding=rounding,
     terminate_when_unhealthy=...)`` (the MuJoCo envs end an episode at a fall
     with it) seeded once with ``seed``; ``policy`` (``None``: uniform random
-    actions) acts deterministically, under a forked torch RNG seeded with ``seed``. An
-    episode runs until the env says done (the time limits: MountainCar 500
+    actions) acts deterministically, under a forked torch RNG seeded with
+    ``seed``. An episode runs until the env says done (the time limits: MountainCar 500
     steps, the others 1,000). The return sums
     :func:`~torchrl_maxconddiv.offline.dataset.task_reward`.
 
@@ -81,8 +81,13 @@ def evaluate_return(
     repeat = 1
     if policy is not None and env_facts(env).grid_cells:
         episodes, repeat = 1, episodes
-    health = {"terminate_when_unhealthy": True} if terminate_when_unhealthy else {}
-    base = make_env(env, seed=None, rounding=rounding, maxconddiv=False, **health)
+    base = make_env(
+        env,
+        seed=None,
+        rounding=rounding,
+        maxconddiv=False,
+        terminate_when_unhealthy=terminate_when_unhealthy,
+    )
     returns = []
     try:
         with (

@@ -468,6 +468,7 @@ def check_collector(config: RunConfig) -> None:
             f"use 'local' or one of {', '.join(REMOTE_METHODS)}.",
         )
     if getattr(config, "reward_obs", "raw") == "scaled" and config.algorithm == "ppo":
+        # (the paper PPO's running statistics live in this process's policy)
         raise ConfigError(
             "collector",
             f"{config.collector!r} cannot run reward_obs='scaled' (the env's "

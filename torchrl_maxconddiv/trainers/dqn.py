@@ -53,7 +53,7 @@ from torchrl_maxconddiv.trainers.config import (
 )
 from torchrl_maxconddiv.trainers.loop import Algorithm, train_loop
 from torchrl_maxconddiv.trainers.mixture import build_mixture
-from torchrl_maxconddiv.trainers.obs_scaling import SCALED_REWARD_METHODS
+from torchrl_maxconddiv.trainers.obs_scaling import check_reward_obs
 from torchrl_maxconddiv.trainers.train_env import policy_in_key
 
 __all__ = [
@@ -188,13 +188,7 @@ def check_dqn_config(config: DQNConfig) -> None:
             f"stacks the scaled observations of q_input='coords', not "
             f"q_input={config.q_input!r}.",
         )
-    check_choice("reward_obs", config.reward_obs, ("raw", "scaled"))
-    if config.reward_obs == "scaled" and config.method not in SCALED_REWARD_METHODS:
-        raise ConfigError(
-            "reward_obs",
-            f"'scaled' applies to {', '.join(SCALED_REWARD_METHODS)}, not "
-            f"{config.method!r}.",
-        )
+    check_reward_obs(config)
     for name in ("eps_init", "eps_end"):
         check_number(name, getattr(config, name), high=1.0, closed="[]")
     check_int("eps_decay_frames", config.eps_decay_frames, 1)

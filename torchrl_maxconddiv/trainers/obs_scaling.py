@@ -24,12 +24,16 @@ from torchrl.data import Unbounded
 from torchrl.envs import Transform
 from torchrl.envs.transforms.rnd import RunningMeanStd
 
+from torchrl_maxconddiv.trainers.config import ConfigError, check_choice
+
 __all__ = [
     "NORM_KEY",
     "SCALED_KEY",
     "SCALED_REWARD_METHODS",
     "ObservationScaler",
     "ScaleObservation",
+    "check_reward_obs",
+    "reward_observation_key",
     "scale_observation",
 ]
 
@@ -40,6 +44,28 @@ SCALED_KEY = "observation_scaled"
 NORM_KEY = "observation_norm"
 #: The rewards that ``reward_obs="scaled"`` can give scaled observations.
 SCALED_REWARD_METHODS = ("maxconddiv", "maxjdiv", "kl", "cmmd")
+
+
+def reward_observation_key(config) -> str | None:
+    """What the window divergence reads with ``reward_obs="scaled"``: the
+    paper PPO's running scaling (:data:`SCALED_KEY`, its statistics shared
+    with the policy), or the DQN's fixed map of the observation box
+    (:data:`NORM_KEY`); ``None`` for the raw observation."""
+    if getattr(config, "reward_obs", "raw") != "scaled":
+        return None
+    return NORM_KEY if config.algorithm == "dqn" else SCALED_KEY
+
+
+def check_reward_obs(config) -> None:
+    """``reward_obs`` is ``"raw"`` or ``"scaled"``, the latter for a window
+    divergence only; a :class:`ConfigError` naming it otherwise."""
+    check_choice("reward_obs", config.reward_obs, ("raw", "scaled"))
+    if config.reward_obs == "scaled" and config.method not in SCALED_REWARD_METHODS:
+        raise ConfigError(
+            "reward_obs",
+            f"'scaled' applies to {', '.join(SCALED_REWARD_METHODS)}, not "
+            f"{config.method!r}.",
+        )
 
 
 def scale_observation(

@@ -81,6 +81,7 @@ from torchrl_maxconddiv.trainers.obs_scaling import (
     SCALED_REWARD_METHODS,
     ObservationScaler,
     ScaleObservation,
+    check_reward_obs,
 )
 from torchrl_maxconddiv.trainers.train_env import policy_in_key
 
@@ -236,18 +237,11 @@ def check_ppo_config(config: PPOConfig) -> None:
         )
     check_positive("reward_scale", config.reward_scale)
     check_positive("obs_clip", config.obs_clip)
-    check_choice("reward_obs", config.reward_obs, ("raw", "scaled"))
-    if config.reward_obs == "scaled":
-        if config.variant != "paper":
-            raise ConfigError(
-                "reward_obs", "'scaled' needs variant='paper' (its statistics)."
-            )
-        if config.method not in SCALED_REWARD_METHODS:
-            raise ConfigError(
-                "reward_obs",
-                f"'scaled' applies to {', '.join(SCALED_REWARD_METHODS)}, not "
-                f"{config.method!r}.",
-            )
+    check_reward_obs(config)
+    if config.reward_obs == "scaled" and config.variant != "paper":
+        raise ConfigError(
+            "reward_obs", "'scaled' needs variant='paper' (its statistics)."
+        )
     check_int("frame_stack", config.frame_stack, 1)
     if config.frame_stack > 1 and config.reward_obs == "scaled":
         raise ConfigError(

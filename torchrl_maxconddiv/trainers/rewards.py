@@ -37,7 +37,7 @@ from torchrl_maxconddiv.icm import ICMLoss, ICMModule, ICMTransform
 from torchrl_maxconddiv.knn_rewards import RE3Transform, RISETransform
 from torchrl_maxconddiv.rnd import make_rnd
 from torchrl_maxconddiv.trainers.config import METHODS, RunConfig
-from torchrl_maxconddiv.trainers.obs_scaling import NORM_KEY, SCALED_KEY
+from torchrl_maxconddiv.trainers.obs_scaling import reward_observation_key
 from torchrl_maxconddiv.transforms import MaxCondDivTransform
 
 __all__ = [
@@ -217,10 +217,8 @@ def _window_keys(config: RunConfig) -> dict[str, Any]:
     the paper PPO's scaled observation
     (:class:`~torchrl_maxconddiv.trainers.obs_scaling.ScaleObservation`), the
     DQN's map of the observation box to ``[-1, 1]`` (``"observation_norm"``)."""
-    if getattr(config, "reward_obs", "raw") == "scaled":
-        key = NORM_KEY if config.algorithm == "dqn" else SCALED_KEY
-        return {"observation_keys": key}
-    return {}
+    key = reward_observation_key(config)
+    return {} if key is None else {"observation_keys": key}
 
 
 def _regime(transform: MaxCondDivTransform) -> KernelRegime:

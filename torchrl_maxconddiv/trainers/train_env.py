@@ -54,7 +54,12 @@ from torchrl_maxconddiv.envs import (
     position_transforms,
 )
 from torchrl_maxconddiv.trainers.config import ConfigError, RunConfig
-from torchrl_maxconddiv.trainers.obs_scaling import NORM_KEY, ScaleObservation
+from torchrl_maxconddiv.trainers.obs_scaling import (
+    NORM_KEY,
+    SCALED_KEY,
+    ScaleObservation,
+    reward_observation_key,
+)
 from torchrl_maxconddiv.trainers.rewards import make_reward
 from torchrl_maxconddiv.trainers.vector_env import ResumableVectorEnv
 from torchrl_maxconddiv.transforms import RoundTransform
@@ -213,15 +218,15 @@ def make_train_env(
         transforms.append(RoundTransform(2, action_keys=[] if discrete else None))
     transforms += position_transforms(config.env, config.observe_position)
     norm = _observation_norm(probe)
-    scaled = getattr(config, "reward_obs", "raw") == "scaled"
-    if scaled and config.algorithm == "ppo":
+    reward_key = reward_observation_key(config)
+    if reward_key == SCALED_KEY:
         # the window divergence reads the PPO's scaled observations; the
         # policy's ObservationScaler shares (and updates) these statistics
         dim = probe.observation_spec["observation"].shape[-1]
         transforms.append(
             ScaleObservation(RunningMeanStd(shape=(dim,)), config.obs_clip)
         )
-    norm_first = scaled and config.algorithm == "dqn"
+    norm_first = reward_key == NORM_KEY
     probe.close()
     if norm_first:
         # the window divergence reads the networks' [-1, 1] observations
