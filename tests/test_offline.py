@@ -338,6 +338,27 @@ class TestLearners:
         assert action["action"].shape == (5, 2) and action["action"].abs().max() <= 1
         assert learner.q_values(torch.zeros(5, 3), torch.zeros(5, 2)).shape == (5, 1)
 
+    def test_continuous_cql_loops_over_its_q_networks_as_vmap_would(self):
+        """The loop (the default) and TorchRL's vmap make the same steps."""
+        data = _rows([20, 12])
+        config = OfflineConfig(algo="cql", hidden=(16, 16), batch_size=32)
+        spec = Bounded(-1.0, 1.0, shape=(2,))
+        loc, scale = torch.randn(3), torch.rand(3) + 0.5
+        runs = {}
+        for vmap in (False, True):
+            torch.manual_seed(0)
+            learner = build_learner(config, 3, spec, loc, scale, vmap=vmap)
+            assert learner.loss.deactivate_vmap is not vmap
+            torch.manual_seed(1)  # the same sampled actions both ways
+            logs = [learner.step(data.clone()) for _ in range(5)]
+            params = [p.detach().flatten() for p in learner.loss.parameters()]
+            runs[vmap] = (logs, torch.cat(params).double())
+        (logs_loop, loop), (logs_vmap, ref) = runs[False], runs[True]
+        torch.testing.assert_close(loop, ref, rtol=1e-5, atol=1e-6)
+        for a, b in zip(logs_loop, logs_vmap, strict=True):
+            assert a.keys() == b.keys()
+            np.testing.assert_allclose(list(a.values()), list(b.values()), rtol=1e-5)
+
     def test_bad_options_name_the_field(self):
         with pytest.raises(ConfigError, match="steps"):
             OfflineConfig(steps=0).check()

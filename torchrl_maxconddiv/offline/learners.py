@@ -17,6 +17,13 @@ Target networks follow their online ones by
 :class:`~torchrl.objectives.SoftUpdate` after every gradient step (TD3+BC:
 after every delayed actor step).
 
+CQL evaluates its two Q-networks in a loop (``deactivate_vmap=True``), not
+with TorchRL's default ``vmap``: on a CPU, for CQL's 30 sampled actions per
+state, the loop's plain matrix products beat ``vmap``'s batched ones (~1.3x a
+gradient step, ``python -m benchmarks.offline_learners``; no gain for IQL,
+TD3+BC or SAC, whose batches are 30x smaller, so they keep ``vmap``), and the
+values are the same to float rounding (``tests/test_offline.py``).
+
 Examples:
     >>> from torchrl.data import OneHot
     >>> config = OfflineConfig(algo="cql", hidden=(8,), batch_size=4)
@@ -287,13 +294,17 @@ def build_learner(
     action_spec: TensorSpec,
     loc: torch.Tensor,
     scale: torch.Tensor,
+    *,
+    vmap: bool = False,
 ) -> Learner:
     """The networks, TorchRL loss, optimiser and target updater of ``config.algo``.
 
     ``action_spec`` is the env's unbatched action spec: a
     :class:`~torchrl.data.OneHot` (discrete envs) or a
     :class:`~torchrl.data.Bounded` box; ``loc`` / ``scale`` normalise the
-    observations (:class:`Normalize`).
+    observations (:class:`Normalize`). ``vmap=True``: continuous CQL's Q
+    ensemble through TorchRL's ``vmap`` (its default; the benchmark's
+    reference) instead of a loop.
     """
     config.check()
     if isinstance(action_spec, OneHot):
@@ -302,7 +313,7 @@ def build_learner(
         raise TypeError(f"need a one-hot or bounded action spec, got {action_spec}.")
     if config.algo == "td3bc":
         return _td3bc(config, obs_dim, action_spec, Normalize(loc, scale))
-    return _continuous(config, obs_dim, action_spec, Normalize(loc, scale))
+    return _continuous(config, obs_dim, action_spec, Normalize(loc, scale), vmap)
 
 
 def _adam(config: OfflineConfig, loss: LossModule) -> torch.optim.Adam:
@@ -374,7 +385,7 @@ def make_qvalue(
 
 
 def _continuous(
-    config: OfflineConfig, obs_dim: int, spec: Bounded, norm: Normalize
+    config: OfflineConfig, obs_dim: int, spec: Bounded, norm: Normalize, vmap: bool
 ) -> Learner:
     act_dim = spec.shape[-1]
     params = TensorDictModule(
@@ -394,7 +405,13 @@ def _continuous(
     )
     qvalue = make_qvalue(config, obs_dim, act_dim, norm)
     if config.algo == "cql":
-        loss = CQLLoss(actor, qvalue, action_spec=spec, min_q_weight=config.cql_weight)
+        loss = CQLLoss(
+            actor,
+            qvalue,
+            action_spec=spec,
+            min_q_weight=config.cql_weight,
+            deactivate_vmap=not vmap,
+        )
         terms = {"loss_actor": 1.0, "loss_qvalue": 1.0, "loss_cql": 1.0}
         terms["loss_alpha"] = 1.0
     else:
