@@ -612,3 +612,90 @@ class TestTermination:
         del meta["terminate_when_unhealthy"]  # written before the key
         (old / "metadata.json").write_text(json.dumps(meta))
         _check_env_options(old, {})
+
+
+class TestLossFunction:
+    """The TD loss: l2 by default (TorchRL's sota scripts), smooth_l1 on ask;
+    runs saved before the option count as the loss that code used."""
+
+    @pytest.mark.parametrize(
+        "algo, spec",
+        [
+            ("cql", OneHot(2)),
+            ("iql", OneHot(2)),
+            ("cql", Bounded(-1.0, 1.0, shape=(2,))),
+            ("iql", Bounded(-1.0, 1.0, shape=(2,))),
+            ("td3bc", Bounded(-1.0, 1.0, shape=(2,))),
+        ],
+    )
+    def test_every_offline_loss_follows_the_option(self, algo, spec):
+        for name in ("l2", "smooth_l1"):
+            options = {} if name == "l2" else {"loss_function": name}
+            config = OfflineConfig(algo=algo, hidden=(8,), **options)
+            learner = build_learner(config, 3, spec, torch.zeros(3), torch.ones(3))
+            assert learner.loss.loss_function == name
+
+    def test_the_online_reference_follows_the_option(self):
+        from torchrl_maxconddiv.envs import make_env
+        from torchrl_maxconddiv.offline.online import _dqn, _sac
+
+        for env_name, build in (("hopper", _sac), ("mountaincar", _dqn)):
+            env = make_env(env_name, seed=0, maxconddiv=False)
+            for name in ("l2", "smooth_l1"):
+                config = OnlineConfig(env=env_name, hidden=(8,), loss_function=name)
+                loss = build(config, env)[2]
+                assert loss.loss_function == name
+            env.close()
+        with pytest.raises(ConfigError, match="loss_function"):
+            OnlineConfig(env="hopper", loss_function="l1").check()
+        with pytest.raises(ConfigError, match="loss_function"):
+            OfflineConfig(loss_function="huber").check()
+
+    @pytest.mark.parametrize("algo, legacy", [("cql", "l2"), ("iql", "smooth_l1")])
+    def test_an_offline_run_saved_before_the_option(
+        self, collected, tmp_path, algo, legacy
+    ):
+        """MountainCar (discrete): old CQL used l2, old IQL smooth_l1; the
+        other loss is refused, naming the field; the old one resumes."""
+        root, _, _ = collected
+        config = OfflineConfig(
+            algo=algo, steps=4, eval_every=2, eval_episodes=1, hidden=(8,),
+            batch_size=16, checkpoint_every=1,
+        )  # fmt: skip
+        out = tmp_path / "run"
+        assert run_offline(root / "ds", config, out, stop_after_steps=2) is None
+        saved = json.loads((out / "config.json").read_text())
+        del saved["offline"]["loss_function"]
+        (out / "config.json").write_text(json.dumps(saved))
+        other = "smooth_l1" if legacy == "l2" else "l2"
+        with pytest.raises(FileExistsError, match=r"\(loss_function\)"):
+            run_offline(root / "ds", OfflineConfig(**{**config.__dict__,
+                        "loss_function": other}), out)  # fmt: skip
+        kept = OfflineConfig(**{**config.__dict__, "loss_function": legacy})
+        assert run_offline(root / "ds", kept, out)["steps"] == 4
+
+    def test_a_finished_offline_run_with_other_options_is_refused(
+        self, collected, tmp_path
+    ):
+        root, _, _ = collected
+        config = OfflineConfig(
+            steps=2, eval_every=2, eval_episodes=1, hidden=(8,), batch_size=16
+        )
+        first = run_offline(root / "ds", config, tmp_path / "run")
+        assert run_offline(root / "ds", config, tmp_path / "run") == first
+        other = OfflineConfig(**{**config.__dict__, "lr": 1e-3})
+        with pytest.raises(FileExistsError, match=r"other options or data \(lr\)"):
+            run_offline(root / "ds", other, tmp_path / "run")
+
+    def test_an_online_run_saved_before_the_option(self, tmp_path):
+        """Old MountainCar DQN runs used l2: they resume under the default."""
+        config = TestOnlineResume._config("mountaincar")
+        assert run_online(config, tmp_path / "run", stop_after_batches=1) is None
+        saved = tmp_path / "run" / "config.json"
+        old = json.loads(saved.read_text())
+        del old["loss_function"]
+        saved.write_text(json.dumps(old))
+        other = OnlineConfig(**{**config.__dict__, "loss_function": "smooth_l1"})
+        with pytest.raises(FileExistsError, match="other options"):
+            run_online(other, tmp_path / "run")
+        assert run_online(config, tmp_path / "run")["frames"] == 300

@@ -19,7 +19,7 @@ from typing import Any
 from torchrl_maxconddiv.envs import ENV_NAMES
 from torchrl_maxconddiv.offline.collect import collect, collect_with_policy
 from torchrl_maxconddiv.offline.dataset import DatasetError
-from torchrl_maxconddiv.offline.learners import ALGOS, OfflineConfig
+from torchrl_maxconddiv.offline.learners import ALGOS, LOSS_FUNCTIONS, OfflineConfig
 from torchrl_maxconddiv.offline.minari_export import export_minari
 from torchrl_maxconddiv.offline.online import OnlineConfig, run_online
 from torchrl_maxconddiv.offline.run import run_offline
@@ -162,6 +162,13 @@ def add_commands(commands: Any) -> None:
     o.add_argument("--batch-size", type=_positive, default=None, metavar="B")
     o.add_argument("--eval-episodes", type=_positive, default=None, metavar="E")
     o.add_argument(
+        "--loss-function",
+        choices=LOSS_FUNCTIONS,
+        default="l2",
+        help="the TD loss of the Q and value networks (default l2, as TorchRL's "
+        "sota scripts; smooth_l1: TorchRL's loss classes' default)",
+    )
+    o.add_argument(
         "--reference",
         type=Path,
         default=None,
@@ -182,6 +189,13 @@ def add_commands(commands: Any) -> None:
     n.add_argument("--out", type=Path, required=True, metavar="DIR")
     n.add_argument("--seed", type=_seed, default=0, metavar="S")
     n.add_argument("--eval-episodes", type=_positive, default=None, metavar="E")
+    n.add_argument(
+        "--loss-function",
+        choices=LOSS_FUNCTIONS,
+        default="l2",
+        help="the TD loss of the Q and value networks (default l2, as TorchRL's "
+        "sota scripts; smooth_l1: TorchRL's loss classes' default)",
+    )
     n.add_argument(
         "--terminate-when-unhealthy",
         action="store_true",
@@ -219,6 +233,14 @@ def add_commands(commands: Any) -> None:
         help="the online reference's budget (default --frames)",
     )
     t.add_argument("--eval-episodes", type=_positive, default=None, metavar="E")
+    t.add_argument(
+        "--loss-function",
+        choices=LOSS_FUNCTIONS,
+        default="l2",
+        help="the TD loss of the offline learners and the online reference "
+        "(default l2, as TorchRL's sota scripts; smooth_l1: TorchRL's loss "
+        "classes' default)",
+    )
     t.add_argument(
         "--small",
         action="store_true",
@@ -310,7 +332,7 @@ def _export_minari(args: argparse.Namespace) -> int:
 
 def _offline(args: argparse.Namespace) -> int:
     def run() -> int:
-        options: dict[str, Any] = {}
+        options: dict[str, Any] = {"loss_function": args.loss_function}
         if args.batch_size is not None:
             options["batch_size"] = args.batch_size
         if args.eval_episodes is not None:
@@ -339,7 +361,7 @@ def _offline(args: argparse.Namespace) -> int:
 
 def _online(args: argparse.Namespace) -> int:
     def run() -> int:
-        options = {}
+        options: dict[str, Any] = {"loss_function": args.loss_function}
         if args.eval_episodes is not None:
             options["eval_episodes"] = args.eval_episodes
         if args.terminate_when_unhealthy:
@@ -375,6 +397,7 @@ def _table4(args: argparse.Namespace) -> int:
             collect_options = {"eval_steps": 100, "checkpoint_eval_steps": 0}
         if args.eval_episodes is not None:
             offline["eval_episodes"] = online["eval_episodes"] = args.eval_episodes
+        offline["loss_function"] = online["loss_function"] = args.loss_function
         if args.quiet:
             collect_options["progress_every"] = 0
         if args.terminate_when_unhealthy:

@@ -74,7 +74,9 @@ __all__ = [
     "Learner",
     "Normalize",
     "OfflineConfig",
+    "LOSS_FUNCTIONS",
     "build_learner",
+    "legacy_loss_function",
     "make_mlp",
     "make_qvalue",
     "observation_stats",
@@ -82,6 +84,18 @@ __all__ = [
 
 #: The offline algorithms (``--algo``).
 ALGOS = ("cql", "iql", "td3bc")
+
+#: The TD losses of the Q and value networks (``loss_function``).
+LOSS_FUNCTIONS = ("l2", "smooth_l1")
+
+
+def legacy_loss_function(algo: str, discrete: bool) -> str:
+    """The TD loss a run saved before ``loss_function`` existed used.
+
+    Discrete CQL (and the online DQN) set ``"l2"``; every other loss took
+    TorchRL's class default, ``"smooth_l1"``.
+    """
+    return "l2" if discrete and algo in ("cql", "dqn") else "smooth_l1"
 
 
 @dataclass
@@ -107,6 +121,10 @@ class OfflineConfig:
     gamma: float = 0.99
     #: Target networks: ``target <- (1 - tau) target + tau online``.
     target_tau: float = 0.005
+    #: TD loss of the Q and value networks: ``"l2"`` (TorchRL's sota scripts,
+    #: the algorithms' papers) or ``"smooth_l1"`` (TorchRL's class default,
+    #: whose gradient stops growing at a TD error of 1).
+    loss_function: Literal["l2", "smooth_l1"] = "l2"
     #: CQL: weight of the conservative penalty (discrete: ``alpha`` of the
     #: ``logsumexp`` term; continuous: ``CQLLoss(min_q_weight=...)``).
     cql_weight: float = 1.0
@@ -143,6 +161,7 @@ class OfflineConfig:
         check_positive("lr", self.lr)
         check_number("gamma", self.gamma, high=1.0)
         check_number("target_tau", self.target_tau, high=1.0, closed="(]")
+        check_choice("loss_function", self.loss_function, LOSS_FUNCTIONS)
         check_positive("cql_weight", self.cql_weight, allow_zero=True)
         check_number(
             "iql_expectile", self.iql_expectile, low=0.5, high=1.0, closed="[)"
@@ -329,7 +348,9 @@ def _discrete(
     q_net = nn.Sequential(norm, make_mlp(config, obs_dim, n))
     if config.algo == "cql":
         actor = QValueActor(q_net, in_keys=["observation"], spec=spec)
-        loss = DiscreteCQLLoss(actor, loss_function="l2", action_space=spec)
+        loss = DiscreteCQLLoss(
+            actor, loss_function=config.loss_function, action_space=spec
+        )
         loss.make_value_estimator(gamma=config.gamma)
         return Learner(
             actor,
@@ -365,6 +386,7 @@ def _discrete(
         action_space=spec,
         expectile=config.iql_expectile,
         temperature=config.iql_temperature,
+        loss_function=config.loss_function,
     )
     loss.make_value_estimator(gamma=config.gamma)
     return Learner(
@@ -410,6 +432,7 @@ def _continuous(
             qvalue,
             action_spec=spec,
             min_q_weight=config.cql_weight,
+            loss_function=config.loss_function,
             deactivate_vmap=not vmap,
         )
         terms = {"loss_actor": 1.0, "loss_qvalue": 1.0, "loss_cql": 1.0}
@@ -424,6 +447,7 @@ def _continuous(
             value,
             expectile=config.iql_expectile,
             temperature=config.iql_temperature,
+            loss_function=config.loss_function,
         )
         terms = {"loss_actor": 1.0, "loss_qvalue": 1.0, "loss_value": 1.0}
     loss.make_value_estimator(gamma=config.gamma)
@@ -449,7 +473,13 @@ def _td3bc(
         TanhModule(in_keys=["param"], out_keys=["action"], spec=spec),
     )
     qvalue = make_qvalue(config, obs_dim, act_dim, norm)
-    loss = TD3BCLoss(actor, qvalue, action_spec=spec, alpha=config.td3bc_alpha)
+    loss = TD3BCLoss(
+        actor,
+        qvalue,
+        action_spec=spec,
+        alpha=config.td3bc_alpha,
+        loss_function=config.loss_function,
+    )
     loss.make_value_estimator(gamma=config.gamma)
     return Learner(
         actor,

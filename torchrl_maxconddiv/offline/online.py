@@ -50,7 +50,13 @@ from torchrl_maxconddiv._compat import (
 )
 from torchrl_maxconddiv.envs import env_facts, make_env
 from torchrl_maxconddiv.offline.dataset import task_reward
-from torchrl_maxconddiv.offline.learners import Normalize, make_mlp, make_qvalue
+from torchrl_maxconddiv.offline.learners import (
+    LOSS_FUNCTIONS,
+    Normalize,
+    legacy_loss_function,
+    make_mlp,
+    make_qvalue,
+)
 from torchrl_maxconddiv.offline.run import evaluate_return
 from torchrl_maxconddiv.trainers.config import (
     ConfigError,
@@ -91,6 +97,10 @@ class OnlineConfig:
     lr: float = 3e-4
     gamma: float = 0.99
     target_tau: float = 0.005
+    #: TD loss of the Q-networks: ``"l2"`` (TorchRL's sota scripts, SAC's and
+    #: DQN's papers) or ``"smooth_l1"`` (TorchRL's ``SACLoss`` default, whose
+    #: gradient stops growing at a TD error of 1).
+    loss_function: Literal["l2", "smooth_l1"] = "l2"
     #: Replay buffer capacity.
     buffer_size: int = 1_000_000
     #: DQN: epsilon-greedy from 1 to ``eps_end`` over ``eps_decay_frames``.
@@ -124,6 +134,7 @@ class OnlineConfig:
             raise ConfigError("env", str(exc)) from None
         if self.algo is not None:
             check_choice("algo", self.algo, ("sac", "dqn"))
+        check_choice("loss_function", self.loss_function, LOSS_FUNCTIONS)
         if self.resolved_algo == "sac" and discrete:
             raise ConfigError("algo", f"sac here is for boxes: {self.env} is discrete.")
         if self.resolved_algo == "dqn" and not discrete:
@@ -188,7 +199,12 @@ def _sac(config: OnlineConfig, env):
         distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
         return_log_prob=True,
     )
-    loss = SACLoss(actor, make_qvalue(config, obs_dim, act_dim, norm), action_spec=spec)
+    loss = SACLoss(
+        actor,
+        make_qvalue(config, obs_dim, act_dim, norm),
+        action_spec=spec,
+        loss_function=config.loss_function,
+    )
     loss.make_value_estimator(gamma=config.gamma)
     terms = ("loss_actor", "loss_qvalue", "loss_alpha")
     return actor, actor, loss, terms, None
@@ -202,7 +218,12 @@ def _dqn(config: OnlineConfig, env):
     egreedy = EGreedyModule(
         spec, eps_end=config.eps_end, annealing_num_steps=config.eps_decay_frames
     )
-    loss = DQNLoss(actor, loss_function="l2", delay_value=True, action_space=spec)
+    loss = DQNLoss(
+        actor,
+        loss_function=config.loss_function,
+        delay_value=True,
+        action_space=spec,
+    )
     loss.make_value_estimator(gamma=config.gamma)
     return actor, TensorDictSequential(actor, egreedy), loss, ("loss",), egreedy
 
@@ -253,8 +274,12 @@ def _json_config(config: OnlineConfig) -> dict[str, Any]:
 
 def _same_options(saved: dict[str, Any], config: OnlineConfig) -> bool:
     """Whether a saved ``config.json`` is ``config``'s; a field it lacks (a
-    run written before the field existed) counts as its default."""
+    run written before the field existed) counts as its default, but for
+    ``loss_function``, as what such a run used."""
     defaults = _json_config(OnlineConfig())
+    if "loss_function" not in saved:
+        discrete = env_facts(config.env).discrete
+        defaults["loss_function"] = legacy_loss_function(config.resolved_algo, discrete)
     return {**defaults, **saved} == _json_config(config)
 
 

@@ -41,6 +41,7 @@ from torchrl_maxconddiv.offline.dataset import (
 from torchrl_maxconddiv.offline.learners import (
     OfflineConfig,
     build_learner,
+    legacy_loss_function,
     observation_stats,
 )
 from torchrl_maxconddiv.trainers.evaluate import EVAL_SEED_OFFSET
@@ -138,6 +139,18 @@ def _write_text(path: Path, text: str) -> None:
     atomic_write(path, lambda tmp: Path(tmp).write_text(text))
 
 
+def _differences(saved: Mapping[str, Any], settings: Mapping[str, Any]) -> list[str]:
+    """The settings (``offline`` fields by name) that differ."""
+    names = []
+    for key in sorted(set(saved) | set(settings)):
+        a, b = saved.get(key), settings.get(key)
+        if key == "offline" and isinstance(a, dict) and isinstance(b, dict):
+            names += [f for f in sorted(set(a) | set(b)) if a.get(f) != b.get(f)]
+        elif a != b:
+            names.append(key)
+    return names
+
+
 def run_offline(
     dataset: str | os.PathLike,
     config: OfflineConfig,
@@ -150,14 +163,17 @@ def run_offline(
     """Trains ``config.algo`` on ``dataset`` into ``out``; returns ``metrics.json``.
 
     A folder holding an unfinished run of the same config and dataset resumes
-    from its checkpoint; a finished one is read back. ``stop_after_steps``
+    from its checkpoint; a finished one is read back; one of other options is
+    refused, finished or not (a ``config.json`` written before
+    ``loss_function`` existed counts as the TD loss that code used).
+    ``stop_after_steps``
     stops after that many steps of this call, as if killed (for tests), and
     returns ``None``.
 
     Raises:
         ConfigError: a bad option (naming it).
         DatasetError: a missing or damaged dataset (naming its path).
-        FileExistsError: ``out`` holds another run.
+        FileExistsError: ``out`` holds another run (naming what differs).
     """
     config.check()
     meta = read_metadata(dataset)
@@ -173,14 +189,21 @@ def run_offline(
         "reference": dict(reference) if reference else None,
     }
     settings = json.loads(json.dumps(settings))
-    if (out / "metrics.json").is_file():
-        return json.loads((out / "metrics.json").read_text())
     if (out / "config.json").is_file():
         saved = json.loads((out / "config.json").read_text())
+        offline = saved.get("offline")
+        if isinstance(offline, dict) and "loss_function" not in offline:
+            # written before the option: what that code used
+            discrete = env_facts(meta["env"]).discrete
+            offline["loss_function"] = legacy_loss_function(config.algo, discrete)
         if saved != settings:
             raise FileExistsError(
-                f"{out} holds an offline run with other options or data."
+                f"{out} holds an offline run with other options or data "
+                f"({', '.join(_differences(saved, settings))}): remove it, or "
+                "run with the same options to resume or read it."
             )
+        if (out / "metrics.json").is_file():
+            return json.loads((out / "metrics.json").read_text())
     elif out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out} is not empty and holds no offline run.")
     out.mkdir(parents=True, exist_ok=True)
