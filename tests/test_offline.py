@@ -72,6 +72,18 @@ def _rows(n_episodes_lengths, obs_dim=3, act_dim=2, truncate_last_full=True):
     return torch.cat(parts)
 
 
+def _forget(run, *key) -> None:
+    """Deletes ``key`` (a path of keys) from ``run``'s ``config.json``, as a
+    run saved before that option existed."""
+    path = run / "config.json"
+    saved = json.loads(path.read_text())
+    parent = saved
+    for k in key[:-1]:
+        parent = parent[k]
+    del parent[key[-1]]
+    path.write_text(json.dumps(saved))
+
+
 def _assert_same(a: TensorDict, b: TensorDict) -> None:
     assert set(a.keys(True, True)) == set(b.keys(True, True))
     for key in a.keys(True, True):
@@ -584,10 +596,7 @@ class TestTermination:
     def test_a_run_saved_before_the_option_resumes(self, tmp_path):
         config = TestOnlineResume._config("mountaincar")
         assert run_online(config, tmp_path / "run", stop_after_batches=1) is None
-        saved = tmp_path / "run" / "config.json"
-        old = json.loads(saved.read_text())
-        del old["terminate_when_unhealthy"]
-        saved.write_text(json.dumps(old))
+        _forget(tmp_path / "run", "terminate_when_unhealthy")
         assert run_online(config, tmp_path / "run")["frames"] == 300
 
     def test_a_finished_run_with_other_options_is_refused(self, tmp_path):
@@ -664,9 +673,7 @@ class TestLossFunction:
         )  # fmt: skip
         out = tmp_path / "run"
         assert run_offline(root / "ds", config, out, stop_after_steps=2) is None
-        saved = json.loads((out / "config.json").read_text())
-        del saved["offline"]["loss_function"]
-        (out / "config.json").write_text(json.dumps(saved))
+        _forget(out, "offline", "loss_function")
         other = "smooth_l1" if legacy == "l2" else "l2"
         with pytest.raises(FileExistsError, match=r"\(loss_function\)"):
             run_offline(root / "ds", OfflineConfig(**{**config.__dict__,
@@ -691,10 +698,7 @@ class TestLossFunction:
         """Old MountainCar DQN runs used l2: they resume under the default."""
         config = TestOnlineResume._config("mountaincar")
         assert run_online(config, tmp_path / "run", stop_after_batches=1) is None
-        saved = tmp_path / "run" / "config.json"
-        old = json.loads(saved.read_text())
-        del old["loss_function"]
-        saved.write_text(json.dumps(old))
+        _forget(tmp_path / "run", "loss_function")
         other = OnlineConfig(**{**config.__dict__, "loss_function": "smooth_l1"})
         with pytest.raises(FileExistsError, match="other options"):
             run_online(other, tmp_path / "run")
