@@ -420,6 +420,8 @@ def test_smoke_table4_runs_and_continues(tmp_path, capsys):
     assert rows["mountaincar", "random"]["dataset_frames"] == 300
     markdown = (tmp_path / "table4.md").read_text()
     assert "| mountaincar | cql | maxconddiv |" in markdown
+    assert rows["mountaincar", "random"]["loss_function"] == "l2"
+    assert "| 0 | l2 |" in markdown
     assert (tmp_path / "table4.csv").read_text().startswith("env,algo,method,mean")
     stamp = (tmp_path / "mountaincar" / "random-seed0" / "cql" / "metrics.json").stat()
     capsys.readouterr()
@@ -703,3 +705,29 @@ class TestLossFunction:
         with pytest.raises(FileExistsError, match="other options"):
             run_online(other, tmp_path / "run")
         assert run_online(config, tmp_path / "run")["frames"] == 300
+
+    def test_table4_states_each_rows_loss(self, tmp_path, capsys):
+        args = smoke_table4_args("random", tmp_path)
+        args[args.index("--small") : args.index("--small")] = [
+            "--algos", "cql,iql", "--loss-function", "smooth_l1",
+        ]  # fmt: skip
+        assert main(args) == 0
+        online = json.loads(
+            (tmp_path / "mountaincar" / "online" / "config.json").read_text()
+        )
+        assert online["loss_function"] == "smooth_l1"
+        rows = json.loads((tmp_path / "table4.json").read_text())["rows"]
+        assert [r["loss_function"] for r in rows] == ["smooth_l1", "smooth_l1"]
+        # a run saved before the option: the loss its code used (discrete
+        # CQL l2, IQL smooth_l1)
+        for algo in ("cql", "iql"):
+            _forget(
+                tmp_path / "mountaincar" / "random-seed0" / algo,
+                "offline",
+                "loss_function",
+            )
+        capsys.readouterr()
+        assert main([*args, "--summarize"]) == 0
+        rows = json.loads((tmp_path / "table4.json").read_text())["rows"]
+        assert [r["loss_function"] for r in rows] == ["l2", "smooth_l1"]
+        assert "| 0 | l2 |" in capsys.readouterr().out

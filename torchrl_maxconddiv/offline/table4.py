@@ -48,7 +48,11 @@ from torchrl_maxconddiv.offline.dataset import (
     optimal_task_return,
     read_metadata,
 )
-from torchrl_maxconddiv.offline.learners import ALGOS, OfflineConfig
+from torchrl_maxconddiv.offline.learners import (
+    ALGOS,
+    OfflineConfig,
+    legacy_loss_function,
+)
 from torchrl_maxconddiv.offline.online import OnlineConfig, run_online
 from torchrl_maxconddiv.offline.run import normalized, run_offline
 from torchrl_maxconddiv.trainers.config import ConfigError
@@ -241,6 +245,20 @@ def _read_json(path: Path) -> dict[str, Any]:
     return json.loads(path.read_text())
 
 
+def _loss_functions(runs: Sequence[Path], algo: str, env: str) -> str:
+    """The TD loss of offline runs, ``"/"``-joined if they differ (a run
+    saved before the option: the loss its code used)."""
+    names = []
+    for run in runs:
+        offline = _read_json(run / "config.json")["offline"]
+        name = offline.get("loss_function") or legacy_loss_function(
+            algo, env_facts(env).discrete
+        )
+        if name not in names:
+            names.append(name)
+    return "/".join(names)
+
+
 def summarize_table4(
     out: str | os.PathLike,
     envs: Sequence[str],
@@ -319,6 +337,9 @@ def summarize_table4(
                             for s in done
                         ],
                         "offline_steps": runs[0]["steps"],
+                        "loss_function": _loss_functions(
+                            [paths[s].parent for s in done], algo, env
+                        ),
                     }
                 )
     table = {"rows": rows, "finished_only": finished_only}
@@ -360,6 +381,7 @@ _CSV_KEYS = (
     "optimal_mean",
     "optimal_ci_low",
     "optimal_ci_high",
+    "loss_function",
     "online_score",
     "random_score",
     "optimal_score",
@@ -403,9 +425,10 @@ def _markdown(rows: list[dict[str, Any]], finished_only: bool = False) -> str:
             if finished_only
             else []
         ),
-        "| env | algo | method | ours | paper | ours / optimal | seeds | online "
-        "| random | optimal | frames | steps | goal transitions in the data |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| env | algo | method | ours | paper | ours / optimal | seeds | TD loss "
+        "| online | random | optimal | frames | steps "
+        "| goal transitions in the data |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         ours = f"{_fmt(r['mean'])} [{_fmt(r['ci_low'])}, {_fmt(r['ci_high'])}]"
@@ -420,7 +443,8 @@ def _markdown(rows: list[dict[str, Any]], finished_only: bool = False) -> str:
         lines.append(
             f"| {r['env']} | {r['algo']} | {r['method']} | {ours} | "
             f"{_fmt(r['paper'])} | {by_optimal} | {','.join(map(str, r['seeds']))} | "
-            f"{r['online_score']:.4g} | {r['random_score']:.4g} | {optimal} | "
+            f"{r['loss_function']} | {r['online_score']:.4g} | "
+            f"{r['random_score']:.4g} | {optimal} | "
             f"{r['dataset_frames']} | {r['offline_steps']} | {goals} |"
         )
     budgets = sorted({f"{r['env']}: {r['online_budget']}" for r in rows})
