@@ -731,3 +731,25 @@ class TestLossFunction:
         rows = json.loads((tmp_path / "table4.json").read_text())["rows"]
         assert [r["loss_function"] for r in rows] == ["l2", "smooth_l1"]
         assert "| 0 | l2 |" in capsys.readouterr().out
+
+
+def test_a_moved_offline_run_resumes_and_other_data_is_refused(collected, tmp_path):
+    """The dataset is known by its files' hashes: a run folder moved with a
+    copy of its dataset resumes to the same scores; other data is refused."""
+    import shutil
+
+    root, _, _ = collected
+    config = OfflineConfig(
+        steps=6, eval_every=3, eval_episodes=1, hidden=(8,), batch_size=16,
+        checkpoint_every=1,
+    )  # fmt: skip
+    whole = run_offline(root / "ds", config, tmp_path / "whole")
+    assert run_offline(root / "ds", config, tmp_path / "a", stop_after_steps=4) is None
+    shutil.copytree(root / "ds", tmp_path / "copy")
+    shutil.move(tmp_path / "a", tmp_path / "b")
+    moved = run_offline(tmp_path / "copy", config, tmp_path / "b")
+    assert moved["score"] == whole["score"] and moved["steps"] == 6
+    other = tmp_path / "other"
+    collect("mountaincar", "maxconddiv", 300, other, options=OPTIONS)
+    with pytest.raises(FileExistsError, match=r"\(dataset_files\)"):
+        run_offline(other, config, tmp_path / "b")

@@ -139,6 +139,10 @@ def _write_text(path: Path, text: str) -> None:
     atomic_write(path, lambda tmp: Path(tmp).write_text(text))
 
 
+def _without_path(settings: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in settings.items() if k != "dataset"}
+
+
 def _differences(saved: Mapping[str, Any], settings: Mapping[str, Any]) -> list[str]:
     """The settings (``offline`` fields by name) that differ."""
     names = []
@@ -196,11 +200,14 @@ def run_offline(
             # written before the option: what that code used
             discrete = env_facts(meta["env"]).discrete
             offline["loss_function"] = legacy_loss_function(config.algo, discrete)
-        if saved != settings:
+        # the dataset by its files' hashes, not its path: a moved or copied
+        # run folder resumes
+        differ = _differences(_without_path(saved), _without_path(settings))
+        if differ:
             raise FileExistsError(
                 f"{out} holds an offline run with other options or data "
-                f"({', '.join(_differences(saved, settings))}): remove it, or "
-                "run with the same options to resume or read it."
+                f"({', '.join(differ)}): remove it, or run with the same "
+                "options to resume or read it."
             )
         if (out / "metrics.json").is_file():
             return json.loads((out / "metrics.json").read_text())
