@@ -247,13 +247,17 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 def _loss_functions(runs: Sequence[Path], algo: str, env: str) -> str:
     """The TD loss of offline runs, ``"/"``-joined if they differ (a run
-    saved before the option: the loss its code used)."""
+    saved before the option: the loss its code used; ``"?"``: a run folder
+    without its ``config.json``)."""
     names = []
     for run in runs:
-        offline = _read_json(run / "config.json")["offline"]
-        name = offline.get("loss_function") or legacy_loss_function(
-            algo, env_facts(env).discrete
-        )
+        if not (run / "config.json").is_file():  # metrics alone: unknown
+            name = "?"
+        else:
+            offline = _read_json(run / "config.json")["offline"]
+            name = offline.get("loss_function") or legacy_loss_function(
+                algo, env_facts(env).discrete
+            )
         if name not in names:
             names.append(name)
     return "/".join(names)
