@@ -19,7 +19,7 @@ after every delayed actor step).
 
 CQL evaluates its two Q-networks in a loop (``deactivate_vmap=True``), not
 with TorchRL's default ``vmap``: on a CPU, for CQL's 30 sampled actions per
-state, the loop's plain matrix products beat ``vmap``'s batched ones (~1.3x a
+state, the loop's plain matrix products beat ``vmap``'s batched ones (1.19x a
 gradient step, ``python -m benchmarks.offline_learners``; no gain for IQL,
 TD3+BC or SAC, whose batches are 30x smaller, so they keep ``vmap``), and the
 values are the same to float rounding (``tests/test_offline.py``).
