@@ -732,6 +732,27 @@ class TestLossFunction:
         assert [r["loss_function"] for r in rows] == ["l2", "smooth_l1"]
         assert "| 0 | l2 |" in capsys.readouterr().out
 
+    @pytest.mark.parametrize(
+        "command",
+        [
+            ["offline", "--dataset", "d", "--steps", "3", "--out", "o"],
+            ["online", "--env", "hopper", "--frames", "9", "--out", "o"],
+            ["table4", "--envs", "hopper", "--methods", "random"]
+            + ["--frames", "9", "--steps", "3", "--out", "o"],
+        ],
+        ids=lambda c: c[0],
+    )
+    def test_every_command_takes_the_loss_function(self, command, capsys):
+        from torchrl_maxconddiv.cli import _parser
+
+        parser = _parser()
+        assert parser.parse_args(command).loss_function == "l2"
+        chosen = [*command, "--loss-function", "smooth_l1"]
+        assert parser.parse_args(chosen).loss_function == "smooth_l1"
+        capsys.readouterr()
+        assert main([*command, "--loss-function", "huber"]) == 2
+        assert "--loss-function: invalid choice: 'huber'" in capsys.readouterr().err
+
 
 def test_a_moved_offline_run_resumes_and_other_data_is_refused(collected, tmp_path):
     """The dataset is known by its files' hashes: a run folder moved with a

@@ -102,6 +102,16 @@ def _seeds(text: str) -> list[int]:
     return seeds
 
 
+def _add_loss_function(parser: argparse.ArgumentParser, of: str) -> None:
+    parser.add_argument(
+        "--loss-function",
+        choices=LOSS_FUNCTIONS,
+        default="l2",
+        help=f"the TD loss of {of} (default l2, as TorchRL's sota scripts; "
+        "smooth_l1: TorchRL's loss classes' default)",
+    )
+
+
 def add_commands(commands: Any) -> None:
     """Adds ``collect``, ``export-minari``, ``offline``, ``online`` and
     ``table4`` to ``commands``."""
@@ -161,13 +171,7 @@ def add_commands(commands: Any) -> None:
     o.add_argument("--seed", type=_seed, default=0, metavar="S")
     o.add_argument("--batch-size", type=_positive, default=None, metavar="B")
     o.add_argument("--eval-episodes", type=_positive, default=None, metavar="E")
-    o.add_argument(
-        "--loss-function",
-        choices=LOSS_FUNCTIONS,
-        default="l2",
-        help="the TD loss of the Q and value networks (default l2, as TorchRL's "
-        "sota scripts; smooth_l1: TorchRL's loss classes' default)",
-    )
+    _add_loss_function(o, "the Q and value networks")
     o.add_argument(
         "--reference",
         type=Path,
@@ -189,13 +193,7 @@ def add_commands(commands: Any) -> None:
     n.add_argument("--out", type=Path, required=True, metavar="DIR")
     n.add_argument("--seed", type=_seed, default=0, metavar="S")
     n.add_argument("--eval-episodes", type=_positive, default=None, metavar="E")
-    n.add_argument(
-        "--loss-function",
-        choices=LOSS_FUNCTIONS,
-        default="l2",
-        help="the TD loss of the Q and value networks (default l2, as TorchRL's "
-        "sota scripts; smooth_l1: TorchRL's loss classes' default)",
-    )
+    _add_loss_function(n, "the Q and value networks")
     n.add_argument(
         "--terminate-when-unhealthy",
         action="store_true",
@@ -233,14 +231,7 @@ def add_commands(commands: Any) -> None:
         help="the online reference's budget (default --frames)",
     )
     t.add_argument("--eval-episodes", type=_positive, default=None, metavar="E")
-    t.add_argument(
-        "--loss-function",
-        choices=LOSS_FUNCTIONS,
-        default="l2",
-        help="the TD loss of the offline learners and the online reference "
-        "(default l2, as TorchRL's sota scripts; smooth_l1: TorchRL's loss "
-        "classes' default)",
-    )
+    _add_loss_function(t, "the offline learners and the online reference")
     t.add_argument(
         "--small",
         action="store_true",
