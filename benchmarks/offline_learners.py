@@ -19,13 +19,12 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 from torchrl.objectives import SoftUpdate
 
-from benchmarks.run import machine, write_json
+from benchmarks.run import machine, write_report
 from torchrl_maxconddiv.envs import make_env
 from torchrl_maxconddiv.offline import OfflineConfig, build_learner
 from torchrl_maxconddiv.offline import online as online_mod
@@ -159,10 +158,7 @@ def main(argv=None) -> dict:
         "machine": machine(),
         "rows": rows,
     }
-    write_json(args.out, "offline_learners.json", result)
-    text = markdown(result)
-    Path(args.out, "offline_learners.md").write_text(text)
-    print(text)
+    write_report(args.out, "offline_learners", result, markdown)
     return result
 
 

@@ -456,6 +456,16 @@ def write_json(out: str | Path, name: str, result: dict) -> Path:
     return path
 
 
+def write_report(out: str | Path, name: str, result: dict, markdown) -> str:
+    """Writes ``<out>/<name>.json`` and ``<out>/<name>.md`` (``markdown(result)``),
+    prints the table and returns it: the common tail of a benchmark's ``main``."""
+    write_json(out, f"{name}.json", result)
+    text = markdown(result)
+    (Path(out) / f"{name}.md").write_text(text)
+    print(text)
+    return text
+
+
 def write_csv(rows: list[dict], path: Path) -> None:
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))

@@ -19,11 +19,10 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import torch
 
-from benchmarks.run import ENV_DIMS, env_transitions, machine, write_json
+from benchmarks.run import ENV_DIMS, env_transitions, machine, write_report
 from torchrl_maxconddiv import ccsd
 from torchrl_maxconddiv import incremental as inc
 from torchrl_maxconddiv._cpu_kernel import set_threads
@@ -123,10 +122,7 @@ def main(argv=None) -> dict:
         "machine": machine(),
         "rows": rows,
     }
-    write_json(args.out, "split_cost.json", result)
-    text = markdown(result)
-    Path(args.out, "split_cost.md").write_text(text)
-    print(text)
+    write_report(args.out, "split_cost", result, markdown)
     return result
 
 

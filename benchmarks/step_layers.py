@@ -39,7 +39,7 @@ import torch
 from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from benchmarks.run import machine, write_json
+from benchmarks.run import machine, write_report
 from torchrl_maxconddiv._compat import gym_env_of
 from torchrl_maxconddiv.trainers import default_config
 from torchrl_maxconddiv.trainers.ppo import TensorActor, make_ppo_modules
@@ -157,12 +157,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", default="results/benchmarks")
     args = parser.parse_args(argv)
     result = measure(args.env, args.steps, args.rounds)
-    write_json(args.out, f"step_layers_{args.env}.json", result)
-    text = markdown(result)
-    path = f"{args.out}/step_layers_{args.env}.md"
-    with open(path, "w") as f:
-        f.write(text)
-    print(text)
+    write_report(args.out, f"step_layers_{args.env}", result, markdown)
     return result
 
 

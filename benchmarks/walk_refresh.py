@@ -23,11 +23,10 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import torch
 
-from benchmarks.run import env_transitions, machine, walk_transitions, write_json
+from benchmarks.run import env_transitions, machine, walk_transitions, write_report
 from torchrl_maxconddiv import incremental as inc
 
 SCALES = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
@@ -131,8 +130,7 @@ def main(argv=None) -> int:
         "rounds": args.rounds,
         "rows": rows,
     }
-    print(write_json(args.out, "walk_refresh.json", result))
-    (Path(args.out) / "walk_refresh.md").write_text(markdown(result))
+    write_report(args.out, "walk_refresh", result, markdown)
     return 0
 
 
