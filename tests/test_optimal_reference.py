@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -27,7 +28,11 @@ from torchrl_maxconddiv.offline import (
     optimal_task_return,
     write_dataset,
 )
-from torchrl_maxconddiv.offline.dataset import goal_transitions
+from torchrl_maxconddiv.offline.dataset import (
+    DatasetError,
+    goal_transitions,
+    read_metadata,
+)
 from torchrl_maxconddiv.offline.run import normalized
 from torchrl_maxconddiv.offline.table4 import summarize_table4
 from torchrl_maxconddiv.trainers import ConfigError
@@ -258,3 +263,46 @@ def test_goal_transitions_count_the_goal_and_the_flag(tmp_path):
     assert goal_transitions(tmp_path / "maze") == int(reached.sum())
     assert goal_transitions(tmp_path / "car") == int(reached.sum())
     assert goal_transitions(tmp_path / "hopper") is None
+    # the count is in metadata.json: a folder that kept it alone (a results/
+    # copy) still answers, MuJoCo's without reading any data
+    for name in ("maze", "car", "hopper"):
+        meta = read_metadata(tmp_path / name)
+        assert meta.get("goal_transitions") == (
+            None if name == "hopper" else int(reached.sum())
+        )
+        shutil.rmtree(tmp_path / name / "data")
+    assert goal_transitions(tmp_path / "maze") == int(reached.sum())
+    assert goal_transitions(tmp_path / "car") == int(reached.sum())
+    assert goal_transitions(tmp_path / "hopper") is None
+
+
+def test_a_dataset_without_the_recorded_count_is_counted_from_its_data(tmp_path):
+    """Datasets written before the count was recorded: counted in the data."""
+    rng = np.random.default_rng()
+    n = 30
+    flag = torch.from_numpy(rng.random(n) < 0.3).unsqueeze(-1)
+    rows = TensorDict(
+        {
+            "observation": torch.rand(n, 2),
+            "action": torch.rand(n, 3),
+            "episode": torch.zeros(n, dtype=torch.int64),
+            "step": torch.arange(n),
+            "next": {
+                "observation": torch.rand(n, 2),
+                "reward": -torch.ones(n, 1),
+                "terminated": flag,
+                "truncated": torch.zeros(n, 1, dtype=torch.bool),
+                "done": flag.clone(),
+            },
+        },
+        [n],
+    )
+    write_dataset(tmp_path / "car", rows, {"env": "mountaincar"})
+    path = tmp_path / "car" / "metadata.json"
+    meta = json.loads(path.read_text())
+    del meta["goal_transitions"]
+    path.write_text(json.dumps(meta))
+    assert goal_transitions(tmp_path / "car") == int(flag.sum())
+    shutil.rmtree(tmp_path / "car" / "data")
+    with pytest.raises(DatasetError, match="missing"):
+        goal_transitions(tmp_path / "car")

@@ -307,19 +307,22 @@ def publish(
     """Completes the dataset built in ``stage/data`` and renames it to ``folder``.
 
     Moves the explorer's run folder in, writes ``metadata.json`` (``info``, the
-    counts, the files' sizes and digests) last, then renames ``stage`` to
-    ``folder`` in one step: ``folder`` is the whole dataset or does not exist.
+    counts, :func:`goal_transitions` where ``info`` names an env with a goal,
+    the files' sizes and digests) last, then renames ``stage`` to ``folder``
+    in one step: ``folder`` is the whole dataset or does not exist.
     """
     folder = Path(folder)
     rows = TensorDict.load_memmap(stage / _DATA)
     if explorer is not None:
         shutil.move(str(explorer), stage / "explorer")
+    goals = _count_goals(info["env"], rows) if "env" in info else None
     metadata = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         **dict(info),
         "transitions": rows.shape[0],
         "episodes": int(torch.unique(rows.get("episode")).numel()),
+        **({} if goals is None else {"goal_transitions": goals}),
         "keys": [k if isinstance(k, str) else list(k) for k in KEYS],
         "files": _files(stage / _DATA),
     }
@@ -359,14 +362,31 @@ def goal_transitions(folder: str | os.PathLike) -> int | None:
     those that end the episode at the flag (``terminated``); ``None`` on the
     MuJoCo envs, which have no goal. An offline learner cannot learn a goal
     its data never reaches: 0 here explains a score of 0.
+
+    Read from ``metadata.json`` where the dataset recorded it (those written
+    since the count was added), else counted in the data; ``None`` on MuJoCo
+    without reading the data: a folder that kept its ``metadata.json`` alone
+    (a ``results/`` copy) still answers.
     """
-    facts = env_facts(read_metadata(folder)["env"])
-    rows = load_transitions(folder, verify=False)
-    if facts.grid_cells:
+    meta = read_metadata(folder)
+    if "goal_transitions" in meta:
+        return int(meta["goal_transitions"])
+    if not _has_goal(meta["env"]):
+        return None
+    return _count_goals(meta["env"], load_transitions(folder, verify=False))
+
+
+def _has_goal(env: str) -> bool:
+    facts = env_facts(env)
+    return bool(facts.grid_cells) or facts.task == "flag_rate"
+
+
+def _count_goals(env: str, rows: TensorDictBase) -> int | None:
+    if not _has_goal(env):
+        return None
+    if env_facts(env).grid_cells:
         return int((rows.get(("next", "reward")) > 0).sum())
-    if facts.task == "flag_rate":
-        return int(rows.get(("next", "terminated")).sum())
-    return None
+    return int(rows.get(("next", "terminated")).sum())
 
 
 def read_metadata(folder: str | os.PathLike) -> dict[str, Any]:
