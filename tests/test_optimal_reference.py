@@ -233,26 +233,32 @@ def test_a_partial_table_uses_the_finished_seeds(tmp_path, capsys):
         summarize_table4(tmp_path / "nothing", envs, methods, [0], finished_only=True)
 
 
-def test_goal_transitions_count_the_goal_and_the_flag(tmp_path):
-    rng = np.random.default_rng()
-    n = 40
-    reached = rng.random(n) < 0.2
-    rows = TensorDict(
+def _reaching_rows(reached: np.ndarray) -> TensorDict:
+    """Dataset rows whose ``reached`` steps get reward 1 and terminate."""
+    n = len(reached)
+    hit = torch.from_numpy(reached).unsqueeze(-1)
+    return TensorDict(
         {
-            "observation": torch.zeros(n, 2),
-            "action": torch.zeros(n, 4),
+            "observation": torch.rand(n, 2),
+            "action": torch.rand(n, 4),
             "episode": torch.zeros(n, dtype=torch.int64),
             "step": torch.arange(n),
             "next": {
-                "observation": torch.zeros(n, 2),
-                "reward": torch.from_numpy(reached).float().unsqueeze(-1),
-                "terminated": torch.from_numpy(reached).unsqueeze(-1),
+                "observation": torch.rand(n, 2),
+                "reward": hit.float(),
+                "terminated": hit,
                 "truncated": torch.zeros(n, 1, dtype=torch.bool),
-                "done": torch.from_numpy(reached).unsqueeze(-1),
+                "done": hit.clone(),
             },
         },
         [n],
     )
+
+
+def test_goal_transitions_count_the_goal_and_the_flag(tmp_path):
+    rng = np.random.default_rng()
+    reached = rng.random(40) < 0.2
+    rows = _reaching_rows(reached)
     maze = rows.clone()
     maze["next", "terminated"].zero_()  # the maze never terminates
     write_dataset(tmp_path / "maze", maze, {"env": "maze"})
@@ -278,25 +284,9 @@ def test_goal_transitions_count_the_goal_and_the_flag(tmp_path):
 
 def test_a_dataset_without_the_recorded_count_is_counted_from_its_data(tmp_path):
     """Datasets written before the count was recorded: counted in the data."""
-    rng = np.random.default_rng()
-    n = 30
-    flag = torch.from_numpy(rng.random(n) < 0.3).unsqueeze(-1)
-    rows = TensorDict(
-        {
-            "observation": torch.rand(n, 2),
-            "action": torch.rand(n, 3),
-            "episode": torch.zeros(n, dtype=torch.int64),
-            "step": torch.arange(n),
-            "next": {
-                "observation": torch.rand(n, 2),
-                "reward": -torch.ones(n, 1),
-                "terminated": flag,
-                "truncated": torch.zeros(n, 1, dtype=torch.bool),
-                "done": flag.clone(),
-            },
-        },
-        [n],
-    )
+    flag = np.random.default_rng().random(30) < 0.3
+    rows = _reaching_rows(flag)
+    rows["next", "reward"].fill_(-1.0)
     write_dataset(tmp_path / "car", rows, {"env": "mountaincar"})
     path = tmp_path / "car" / "metadata.json"
     meta = json.loads(path.read_text())
