@@ -229,6 +229,20 @@ def test_a_partial_table_uses_the_finished_seeds(tmp_path, capsys):
     assert "| mountaincar | cql | icm |" in markdown and "| 0,2 |" in markdown
     assert "still running" in markdown
     assert [r["goal_transitions"] for r in table["rows"]] == [[None, None]]  # no data
+    assert table["complete"] is False
+    table = summarize_table4(  # the online run there, icm's seed 1 not yet
+        tmp_path, ["mountaincar"], ["icm"], [0, 1, 2], ["cql"], finished_only=True
+    )
+    assert table["complete"] is False
+    assert "still running" in (tmp_path / "table4.md").read_text()
+    # every run asked for finished: the page no longer says "still running"
+    table = summarize_table4(
+        tmp_path, ["mountaincar"], ["icm"], [0, 2], ["cql"], finished_only=True
+    )
+    assert table["complete"] is True and table["finished_only"] is True
+    assert "still running" not in (tmp_path / "table4.md").read_text()
+    table = summarize_table4(tmp_path, ["mountaincar"], ["icm"], [0, 2], ["cql"])
+    assert table["complete"] is True
     with pytest.raises(ConfigError, match="out: .* not a folder"):
         summarize_table4(tmp_path / "nothing", envs, methods, [0], finished_only=True)
 

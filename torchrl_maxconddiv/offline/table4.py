@@ -276,15 +276,18 @@ def summarize_table4(
     ``finished_only``: a table of what has finished so far (a protocol still
     running): each row over the seeds whose offline run has its
     ``metrics.json`` (listed in the row's ``seeds``), rows and envs with none
-    left out; otherwise every run must be there.
+    left out; otherwise every run must be there. ``complete`` in the table:
+    every run asked for is there (the page then says nothing of a protocol
+    still running, ``finished_only`` or not).
     """
     out = Path(out)
     if not out.is_dir():
         raise ConfigError("out", f"{out} is not a folder of table4 runs.")
-    rows = []
+    rows, complete = [], True
     for env in envs:
         online_metrics = out / env / "online" / "metrics.json"
         if finished_only and not online_metrics.is_file():
+            complete = False
             continue
         online = _read_json(online_metrics)
         random = online["random_score"]
@@ -296,6 +299,7 @@ def summarize_table4(
                     for s in seeds
                 }
                 done = [s for s, p in paths.items() if p.is_file() or not finished_only]
+                complete = complete and len(done) == len(paths)
                 if not done:
                     continue
                 runs = [_read_json(paths[s]) for s in done]
@@ -346,10 +350,10 @@ def summarize_table4(
                         ),
                     }
                 )
-    table = {"rows": rows, "finished_only": finished_only}
+    table = {"rows": rows, "finished_only": finished_only, "complete": complete}
     write_json(out / "table4.json", table)
     _write(out / "table4.csv", _csv(rows))
-    _write(out / "table4.md", _markdown(rows, finished_only))
+    _write(out / "table4.md", _markdown(rows, running=not complete))
     return table
 
 
@@ -408,7 +412,7 @@ def _fmt(value: float | None) -> str:
     return "nan" if not math.isfinite(value) else f"{value:.3f}"
 
 
-def _markdown(rows: list[dict[str, Any]], finished_only: bool = False) -> str:
+def _markdown(rows: list[dict[str, Any]], running: bool = False) -> str:
     lines = [
         "# Table 4 (ExORL protocol)",
         "",
@@ -426,7 +430,7 @@ def _markdown(rows: list[dict[str, Any]], finished_only: bool = False) -> str:
                 "row over the seeds listed.",
                 "",
             ]
-            if finished_only
+            if running
             else []
         ),
         "| env | algo | method | ours | paper | ours / optimal | seeds | TD loss "
