@@ -132,6 +132,15 @@ def test_summarize_only_tables_the_finished_points_and_trains_nothing(
     saved = json.loads((tmp_path / "sweep.json").read_text())
     assert saved["points_planned"] == 4
     assert "1 of 4" in (tmp_path / "sweep.md").read_text()
+    # at other seeds the point is not finished (a sweep run seed by seed)
+    result = sweep(
+        "maze", [1.0], [6], [0, 1], tmp_path, options=TINY, summarize_only=True
+    )
+    assert result["points"] == [] and trained == []
+    # the whole grid finished: the page says nothing of a running sweep
+    result = sweep("maze", [1.0], [6], [0], tmp_path, options=TINY, summarize_only=True)
+    assert len(result["points"]) == 1 and result["points_planned"] == 1
+    assert "still running" not in (tmp_path / "sweep.md").read_text()
 
 
 def test_a_second_call_reads_finished_points(tmp_path, monkeypatch):

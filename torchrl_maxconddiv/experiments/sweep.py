@@ -103,7 +103,9 @@ def sweep(
         summarize_only (bool): train nothing; write the table of the points
             (and the baseline) whose comparison has finished, for a sweep
             still running (``"finished_only": true`` in ``sweep.json``, the
-            count of points planned beside it). Defaults to ``False``.
+            count of points planned beside it): a point counts once its
+            comparison has finished at exactly ``seeds``. Defaults to
+            ``False``.
 
     Returns:
         the summary (also ``<out>/sweep.json``).
@@ -146,9 +148,9 @@ def sweep(
                 env, method, seed=seed, **options, sigma=sigma, tau=width // 2
             ).check()
     if summarize_only:
-        done = [p for p in points if (point_folder(out, *p) / "summary.json").exists()]
-        if baseline is not None and not (
-            (baseline_folder(out, baseline) / "summary.json").exists()
+        done = [p for p in points if _summarized(point_folder(out, *p), seeds)]
+        if baseline is not None and not _summarized(
+            baseline_folder(out, baseline), seeds
         ):
             baseline = None
         return summarize_sweep(
@@ -223,6 +225,15 @@ def summarize_sweep(
     return result
 
 
+def _summarized(folder: Path, seeds: Sequence[int]) -> bool:
+    """``folder``'s comparison has finished at exactly ``seeds`` (a point run
+    at other seeds, e.g. one seed at a time, is not in a table of these)."""
+    path = folder / "summary.json"
+    if not path.exists():
+        return False
+    return sorted(json.loads(path.read_text())["seeds"]) == sorted(seeds)
+
+
 def _means(folder: Path, method: str) -> dict[str, Any]:
     """The :data:`SWEPT` means and intervals of ``method`` in a compare folder."""
     stats = json.loads((folder / "summary.json").read_text())["per_method"][method]
@@ -282,7 +293,7 @@ def _markdown(result: Mapping[str, Any]) -> str:
         "off-diagonal kernel entries above 1e-3 in the training windows) below.",
         "",
     ]
-    if result.get("finished_only"):
+    if result.get("finished_only") and len(rows) < result["points_planned"]:
         lines += [
             f"The points finished so far: {len(rows)} of "
             f"{result['points_planned']} (the sweep is still running).",
