@@ -315,7 +315,8 @@ def publish(
     rows = TensorDict.load_memmap(stage / _DATA)
     if explorer is not None:
         shutil.move(str(explorer), stage / "explorer")
-    goals = _count_goals(info["env"], rows) if "env" in info else None
+    env = info.get("env")
+    goals = _count_goals(env, rows) if env is not None and _has_goal(env) else None
     metadata = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -381,9 +382,8 @@ def _has_goal(env: str) -> bool:
     return bool(facts.grid_cells) or facts.task == "flag_rate"
 
 
-def _count_goals(env: str, rows: TensorDictBase) -> int | None:
-    if not _has_goal(env):
-        return None
+def _count_goals(env: str, rows: TensorDictBase) -> int:
+    """The goal transitions of ``rows`` of an env with a goal (:func:`_has_goal`)."""
     if env_facts(env).grid_cells:
         return int((rows.get(("next", "reward")) > 0).sum())
     return int(rows.get(("next", "terminated")).sum())
