@@ -399,6 +399,34 @@ class TestLearners:
         normed = run_offline(root / "ds", config, tmp_path / "c", reference=ref)
         assert normed["normalized_score"] == (normed["score"] + 500.0) / 400.0
 
+    def test_a_finished_run_is_scored_again_by_a_new_reference(
+        self, collected, tmp_path
+    ):
+        """The reference is bookkeeping, not an option of the run: a finished
+        run read back against another online score (one trained longer) is
+        not refused nor trained again; its normalised scores follow it."""
+        root, _, _ = collected
+        config = OfflineConfig(
+            steps=4, eval_every=2, eval_episodes=1, hidden=(16,), batch_size=32
+        )
+        rng = np.random.default_rng()
+        first = {"online": float(rng.uniform(-200, -100)), "random": -500.0}
+        ran = run_offline(root / "ds", config, tmp_path / "r", reference=first)
+        saved = (tmp_path / "r" / "metrics.json").read_text()
+        later = {"online": float(rng.uniform(-90, 0)), "random": -450.0}
+        again = run_offline(root / "ds", config, tmp_path / "r", reference=later)
+        assert (tmp_path / "r" / "metrics.json").read_text() == saved  # not rerun
+        assert again["score"] == ran["score"]
+        assert again["reference"] == later
+        for key, raw in (
+            ("normalized_score", "score"),
+            ("best_normalized_score", "best_score"),
+        ):
+            want = (ran[raw] - later["random"]) / (later["online"] - later["random"])
+            assert again[key] == pytest.approx(want, rel=1e-12)
+        plain = run_offline(root / "ds", config, tmp_path / "r")
+        assert plain["normalized_score"] == ran["normalized_score"]  # as saved
+
 
 # ------------------------------------------------------------------ table4
 def smoke_table4_args(methods: str, out) -> list[str]:

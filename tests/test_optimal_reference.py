@@ -193,6 +193,34 @@ def test_the_table_normalises_grid_worlds_by_the_optimal_return(tmp_path):
     assert f"{row['optimal_mean']:.3f} [" in markdown and "| 863 |" in markdown
 
 
+def test_the_table_scores_every_run_by_the_online_run_there_now(tmp_path):
+    """A run scored against an older reference (its ``normalized_score``) is
+    normalised again from its raw score by the online run in the folder."""
+    rng = np.random.default_rng()
+    online, random_score = float(rng.uniform(500, 2000)), float(rng.uniform(-90, -10))
+    _write(
+        tmp_path / "ant" / "online" / "metrics.json",
+        {"score": online, "random_score": random_score, "budget": "b"},
+    )
+    raw = rng.uniform(-300, 900, size=3).tolist()
+    stale = {"online": online / 2, "random": random_score * 3}
+    for seed, score in enumerate(raw):
+        _write(
+            tmp_path / "ant" / f"icm-seed{seed}" / "iql" / "metrics.json",
+            {
+                "score": score,
+                "normalized_score": normalized(score, stale),
+                "dataset_frames": 100,
+                "steps": 10,
+            },
+        )
+    (row,) = summarize_table4(tmp_path, ["ant"], ["icm"], [0, 1, 2], ["iql"])["rows"]
+    expected = [(s - random_score) / (online - random_score) for s in raw]
+    assert row["normalized_scores"] == pytest.approx(expected, rel=1e-12)
+    assert row["mean"] == pytest.approx(sum(expected) / 3, rel=1e-12)
+    assert row["online_score"] == online and row["raw_scores"] == raw
+
+
 def test_a_partial_table_uses_the_finished_seeds(tmp_path, capsys):
     rng = np.random.default_rng()
     online, random_score = float(rng.uniform(-200, -100)), -500.0

@@ -140,7 +140,26 @@ def _write_text(path: Path, text: str) -> None:
 
 
 def _without_path(settings: Mapping[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in settings.items() if k != "dataset"}
+    """The settings that make a run: not the dataset's path (a moved folder
+    is the same run), nor the reference scores (bookkeeping: a finished run
+    is normalised again by another reference, see :func:`_renormalized`)."""
+    return {k: v for k, v in settings.items() if k not in ("dataset", "reference")}
+
+
+def _renormalized(
+    metrics: dict[str, Any], reference: Mapping[str, float] | None
+) -> dict[str, Any]:
+    """``metrics`` of a finished run with its normalised scores for
+    ``reference`` (the run may have been scored against another one, e.g. an
+    online reference trained longer since); ``None``: as saved."""
+    if reference is None:
+        return metrics
+    return {
+        **metrics,
+        "reference": dict(reference),
+        "normalized_score": normalized(metrics["score"], reference),
+        "best_normalized_score": normalized(metrics["best_score"], reference),
+    }
 
 
 def _differences(saved: Mapping[str, Any], settings: Mapping[str, Any]) -> list[str]:
@@ -167,7 +186,9 @@ def run_offline(
     """Trains ``config.algo`` on ``dataset`` into ``out``; returns ``metrics.json``.
 
     A folder holding an unfinished run of the same config and dataset resumes
-    from its checkpoint; a finished one is read back; one of other options is
+    from its checkpoint; a finished one is read back (its normalised scores
+    for ``reference``, whatever reference it was first scored against); one of
+    other options is
     refused, finished or not (a ``config.json`` written before
     ``loss_function`` existed counts as the TD loss that code used).
     ``stop_after_steps``
@@ -210,7 +231,8 @@ def run_offline(
                 "options to resume or read it."
             )
         if (out / "metrics.json").is_file():
-            return json.loads((out / "metrics.json").read_text())
+            metrics = json.loads((out / "metrics.json").read_text())
+            return _renormalized(metrics, reference)
     elif out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out} is not empty and holds no offline run.")
     out.mkdir(parents=True, exist_ok=True)

@@ -278,7 +278,10 @@ def summarize_table4(
     ``metrics.json`` (listed in the row's ``seeds``), rows and envs with none
     left out; otherwise every run must be there. ``complete`` in the table:
     every run asked for is there (the page then says nothing of a protocol
-    still running, ``finished_only`` or not).
+    still running, ``finished_only`` or not). Every score is normalised by
+    the online run in ``out/<env>/online`` as it is now, from the runs' raw
+    scores: a reference trained again (a longer budget) re-scores the finished
+    runs without training them again.
     """
     out = Path(out)
     if not out.is_dir():
@@ -291,6 +294,7 @@ def summarize_table4(
             continue
         online = _read_json(online_metrics)
         random = online["random_score"]
+        reference = {"online": online["score"], "random": random}
         optimal = optimal_task_return(env)
         for algo in _algos_for(env, algos):
             for method in methods:
@@ -303,9 +307,11 @@ def summarize_table4(
                 if not done:
                     continue
                 runs = [_read_json(paths[s]) for s in done]
-                scores = [r["normalized_score"] for r in runs]
-                mean, low, high = _mean_interval(scores)
                 raw = [r["score"] for r in runs]
+                # by the online run in ``out`` now, whatever reference a run
+                # was first scored against (one trained longer since, say)
+                scores = [normalized(score, reference) for score in raw]
+                mean, low, high = _mean_interval(scores)
                 by_optimal = (
                     [
                         normalized(score, {"online": optimal, "random": random})
