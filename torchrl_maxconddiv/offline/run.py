@@ -187,13 +187,11 @@ def run_offline(
 
     A folder holding an unfinished run of the same config and dataset resumes
     from its checkpoint; a finished one is read back (its normalised scores
-    for ``reference``, whatever reference it was first scored against); one of
-    other options is
-    refused, finished or not (a ``config.json`` written before
-    ``loss_function`` existed counts as the TD loss that code used).
-    ``stop_after_steps``
-    stops after that many steps of this call, as if killed (for tests), and
-    returns ``None``.
+    for ``reference``, whatever reference it was first scored against); one
+    of other options is refused, finished or not (a ``config.json`` written
+    before ``loss_function`` existed counts as the TD loss that code used).
+    ``stop_after_steps`` stops after that many steps of this call, as if
+    killed (for tests), and returns ``None``.
 
     Raises:
         ConfigError: a bad option (naming it).

@@ -181,7 +181,7 @@ def table4(
         )
         say(f"{env}: online reference")
         online = run_online(online_cfg, out / env / "online", progress=progress)
-        reference = {"online": online["score"], "random": online["random_score"]}
+        reference = _reference(online)
         for label in methods:
             method, overrides = _variant(env, label)
             for seed in seeds:
@@ -214,6 +214,11 @@ def table4(
                         progress=progress,
                     )
     return summarize_table4(out, envs, methods, seeds, algos)
+
+
+def _reference(online: Mapping[str, Any]) -> dict[str, float]:
+    """The scores an online run's ``metrics.json`` normalises by."""
+    return {"online": online["score"], "random": online["random_score"]}
 
 
 def _algos_for(env: str, algos: Sequence[str]) -> list[str]:
@@ -294,7 +299,7 @@ def summarize_table4(
             continue
         online = _read_json(online_metrics)
         random = online["random_score"]
-        reference = {"online": online["score"], "random": random}
+        reference = _reference(online)
         optimal = optimal_task_return(env)
         for algo in _algos_for(env, algos):
             for method in methods:
