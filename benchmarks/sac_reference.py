@@ -156,7 +156,9 @@ def main(variant: str, frames: int) -> None:
     for batch in collector:
         n += batch.numel()
         rewards = batch["next", "reward"].squeeze(-1).tolist()
-        for r, d in zip(rewards, batch["next", "done"].squeeze(-1).tolist()):
+        for r, d in zip(
+            rewards, batch["next", "done"].squeeze(-1).tolist(), strict=True
+        ):
             episode += r
             if d:
                 returns.append(episode)
