@@ -7,6 +7,8 @@ import json
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from tensordict import TensorDict
 from torchrl.data import Bounded, OneHot
 
@@ -547,6 +549,106 @@ def test_table4_runs_method_variants(tmp_path, capsys):
         assert main(bad_args) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "--methods" in err[0] and named in err[0], err
+
+
+class TestOnlineSAC:
+    """The online reference's SAC, against the soft Bellman backup and the
+    actor objective written here in float64."""
+
+    @staticmethod
+    def _batch(gen, n, obs_dim, act_dim):
+        terminated = torch.rand(n, 1, generator=gen) < 0.4
+        terminated[0], terminated[1] = True, False
+        return TensorDict(
+            {
+                "observation": torch.randn(n, obs_dim, generator=gen),
+                "action": torch.rand(n, act_dim, generator=gen) * 2 - 1,
+                ("next", "observation"): torch.randn(n, obs_dim, generator=gen),
+                ("next", "reward"): torch.randn(n, 1, generator=gen),
+                ("next", "done"): terminated.clone(),
+                ("next", "terminated"): terminated,
+            },
+            [n],
+        )
+
+    @staticmethod
+    def _q(loss, params, observation, action):
+        """Q of each of the loss's two networks under ``params``, float64."""
+        values = []
+        for i in range(2):
+            with params[i].to_module(loss.qvalue_network):
+                td = TensorDict({"observation": observation, "action": action}, [])
+                values.append(
+                    loss.qvalue_network(td)["state_action_value"].squeeze(-1).double()
+                )
+        return torch.stack(values)
+
+    @settings(max_examples=5, deadline=None)
+    @given(seed=st.integers(0, 2**31 - 1))
+    def test_q_target_and_actor_loss_are_the_soft_bellman_formulas(self, seed):
+        """Target: r + gamma (1 - terminated) (min over the *target* nets of
+        Q(s', a') - alpha log pi(a' | s')), a' drawn from the policy;
+        actor loss: mean of alpha log pi(a | s) - min over the online nets of
+        Q(s, a). The target nets are moved off the online ones first, so a
+        loss that bootstrapped from the online nets, or past a termination,
+        fails."""
+        from torchrl_maxconddiv.envs import make_env
+        from torchrl_maxconddiv.offline.online import _sac
+
+        gen = torch.Generator().manual_seed(seed)
+        torch.manual_seed(seed)
+        config = OnlineConfig(env="hopper", hidden=(32, 32), gamma=0.97)
+        env = make_env("hopper", maxconddiv=False, seed=None)
+        actor, _, loss, _, _ = _sac(config, env)
+        obs_dim = env.observation_spec["observation"].shape[-1]
+        batch = self._batch(gen, 16, obs_dim, env.action_spec.shape[-1])
+        with torch.no_grad():
+            for p in loss.target_qvalue_network_params.values(True, True):
+                p.add_(0.3 * torch.randn(p.shape, generator=gen))
+            loss.log_alpha.fill_(float(torch.randn((), generator=gen)))
+        online = loss.qvalue_network_params.flatten_keys()
+        moved = loss.target_qvalue_network_params.flatten_keys()
+        assert not any((online[k] == moved[k]).all() for k in online.keys())
+        alpha = loss.log_alpha.detach().double().exp()
+
+        torch.manual_seed(seed + 1)
+        target = loss._compute_target_v2(batch.clone()).squeeze(-1).double()
+        torch.manual_seed(seed + 1)
+        with torch.no_grad():
+            dist = actor.get_dist(batch["next"].clone())
+            action = dist.rsample()
+            log_prob = dist.log_prob(action).double()
+            q = (
+                self._q(
+                    loss,
+                    loss.target_qvalue_network_params,
+                    batch["next", "observation"],
+                    action,
+                )
+                .min(0)
+                .values
+            )
+        alive = (~batch["next", "terminated"]).squeeze(-1).double()
+        reward = batch["next", "reward"].squeeze(-1).double()
+        expected = reward + 0.97 * alive * (q - alpha * log_prob)
+        torch.testing.assert_close(target, expected, rtol=1e-5, atol=1e-5)
+
+        torch.manual_seed(seed + 2)
+        actor_loss, _ = loss.actor_loss(batch.clone())
+        torch.manual_seed(seed + 2)
+        with torch.no_grad():
+            dist = actor.get_dist(batch.clone())
+            action = dist.rsample()
+            log_prob = dist.log_prob(action).double()
+            q = (
+                self._q(loss, loss.qvalue_network_params, batch["observation"], action)
+                .min(0)
+                .values
+            )
+        expected = (alpha * log_prob - q).mean()
+        torch.testing.assert_close(
+            actor_loss.mean().double(), expected, rtol=1e-5, atol=1e-5
+        )
 
 
 class TestTermination:
