@@ -479,6 +479,60 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert KEYS[0] == "observation"
 
 
+class TestOnlineSet:
+    """``online --set KEY=VALUE``: any OnlineConfig field without a flag."""
+
+    @staticmethod
+    def _captured(monkeypatch):
+        import torchrl_maxconddiv.offline.cli as offline_cli
+
+        seen = []
+
+        def fake(config, out):
+            seen.append(config)
+            return {
+                "env": config.env,
+                "algo": "sac",
+                "score": 1.0,
+                "random_score": 0.0,
+                "budget": "b",
+            }
+
+        monkeypatch.setattr(offline_cli, "run_online", fake)
+        return seen
+
+    def test_fields_reach_the_config(self, tmp_path, monkeypatch, capsys):
+        seen = self._captured(monkeypatch)
+        args = ["online", "--env", "hopper", "--frames", "30000"]
+        args += ["--out", str(tmp_path / "o"), "--set", "init_random_frames=25000"]
+        args += ["--set", "hidden=64,32", "--set", "lr=1e-3"]
+        assert main(args) == 0
+        (config,) = seen
+        assert config.init_random_frames == 25_000
+        assert config.hidden == (64, 32) and config.lr == 1e-3
+        assert config.frames == 30_000 and config.batch_size == 256
+        assert main(args[:7]) == 0  # without --set: the command's default
+        assert seen[1].init_random_frames == 5_000 and seen[1].hidden == (256, 256)
+
+    @pytest.mark.parametrize(
+        "pair, words",
+        [
+            ("foo=1", ["'foo'", "not an option", "init_random_frames"]),
+            ("seed=3", ["use --seed"]),
+            ("lr=abc", ["lr", "float"]),
+            ("lr", ["KEY=VALUE"]),
+            ("init_random_frames=-1", ["init_random_frames"]),
+        ],
+    )
+    def test_a_bad_pair_is_one_line_naming_it(self, tmp_path, capsys, pair, words):
+        args = ["online", "--env", "hopper", "--frames", "100"]
+        code = main(args + ["--out", str(tmp_path / "o"), "--set", pair])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1, err
+        assert all(w in err[0] for w in words), err[0]
+        assert not (tmp_path / "o").exists()
+
+
 class TestOnlineResume:
     @staticmethod
     def _config(env):

@@ -10,6 +10,7 @@ naming the argument, ``maxconddiv <command>: error: ...``) or 130 (interrupted).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Callable
@@ -24,7 +25,7 @@ from torchrl_maxconddiv.offline.minari_export import export_minari
 from torchrl_maxconddiv.offline.online import OnlineConfig, run_online
 from torchrl_maxconddiv.offline.run import run_offline
 from torchrl_maxconddiv.offline.table4 import summarize_table4, table4
-from torchrl_maxconddiv.trainers.config import METHODS, ConfigError
+from torchrl_maxconddiv.trainers.config import METHODS, ConfigError, parse_field
 
 __all__ = ["COMMANDS", "add_commands"]
 
@@ -200,6 +201,14 @@ def add_commands(commands: Any) -> None:
         help="MuJoCo: a fall ends the episode (the standard task), in training "
         "and evaluation",
     )
+    n.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any other OnlineConfig field, e.g. --set init_random_frames=25000 "
+        "--set lr=1e-3 (repeatable)",
+    )
 
     t = commands.add_parser(
         "table4",
@@ -350,6 +359,43 @@ def _offline(args: argparse.Namespace) -> int:
     return _handle("offline", run)
 
 
+#: The OnlineConfig fields ``online`` has a flag of its own for.
+_ONLINE_FLAGS = {
+    "env": "--env",
+    "algo": "--algo",
+    "frames": "--frames",
+    "seed": "--seed",
+    "eval_episodes": "--eval-episodes",
+    "loss_function": "--loss-function",
+    "terminate_when_unhealthy": "--terminate-when-unhealthy",
+}
+
+
+def _online_overrides(pairs: list[str]) -> dict[str, Any]:
+    """``online --set KEY=VALUE`` pairs as OnlineConfig fields; a bad pair
+    raises :class:`ConfigError` naming ``--set`` and the key."""
+    names = sorted(f.name for f in dataclasses.fields(OnlineConfig))
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        key = key.strip()
+        if not sep:
+            raise ConfigError("--set", f"expected KEY=VALUE, got {pair!r}")
+        if key not in names:
+            raise ConfigError(
+                "--set",
+                f"{key!r} is not an option of OnlineConfig (options: "
+                f"{', '.join(n for n in names if n not in _ONLINE_FLAGS)})",
+            )
+        if key in _ONLINE_FLAGS:
+            raise ConfigError("--set", f"use {_ONLINE_FLAGS[key]} for {key!r}")
+        try:
+            out[key] = parse_field(OnlineConfig, key, text.strip())
+        except ValueError as exc:
+            raise ConfigError("--set", f"{key}: {exc}, got {text!r}") from None
+    return out
+
+
 def _online(args: argparse.Namespace) -> int:
     def run() -> int:
         options: dict[str, Any] = {"loss_function": args.loss_function}
@@ -357,13 +403,13 @@ def _online(args: argparse.Namespace) -> int:
             options["eval_episodes"] = args.eval_episodes
         if args.terminate_when_unhealthy:
             options["terminate_when_unhealthy"] = True
-        config = OnlineConfig(
-            env=args.env,
-            algo=args.algo,
-            frames=args.frames,
-            seed=args.seed,
-            init_random_frames=min(5_000, args.frames // 2),
+        options = {
+            "init_random_frames": min(5_000, args.frames // 2),
             **options,
+            **_online_overrides(args.set),
+        }
+        config = OnlineConfig(
+            env=args.env, algo=args.algo, frames=args.frames, seed=args.seed, **options
         )
         m = run_online(config, args.out)
         print(
