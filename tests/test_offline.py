@@ -704,6 +704,35 @@ class TestOnlineSAC:
             actor_loss.mean().double(), expected, rtol=1e-5, atol=1e-5
         )
 
+    @pytest.mark.parametrize("alpha", [None, 0.2])
+    def test_a_fixed_alpha_stays_and_a_tuned_one_moves(self, alpha):
+        from torchrl_maxconddiv.envs import make_env
+        from torchrl_maxconddiv.offline.online import _sac
+
+        gen = torch.Generator().manual_seed(int(torch.randint(2**31, ())))
+        config = OnlineConfig(env="hopper", hidden=(16,), alpha=alpha)
+        env = make_env("hopper", maxconddiv=False, seed=None)
+        _, _, loss, terms, _ = _sac(config, env)
+        optimizer = torch.optim.Adam(loss.parameters(), lr=1e-2)
+        obs_dim = env.observation_spec["observation"].shape[-1]
+        for _ in range(3):
+            batch = self._batch(gen, 32, obs_dim, env.action_spec.shape[-1])
+            out = loss(batch)
+            optimizer.zero_grad()
+            sum(out[k] for k in terms).backward()
+            optimizer.step()
+        tuned = any(p is loss.log_alpha for p in loss.parameters())
+        if alpha is None:
+            assert tuned and loss._alpha.item() != 1.0
+        else:
+            assert not tuned and loss._alpha.item() == pytest.approx(0.2, rel=1e-6)
+
+    def test_alpha_is_checked(self):
+        with pytest.raises(ConfigError, match="alpha"):
+            OnlineConfig(env="mountaincar", alpha=0.2).check()
+        with pytest.raises(ConfigError, match="alpha"):
+            OnlineConfig(env="hopper", alpha=0.0).check()
+
 
 class TestTermination:
     """``terminate_when_unhealthy``: the explorers' env, the online

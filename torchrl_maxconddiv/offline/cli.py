@@ -267,7 +267,7 @@ def _handle(command: str, run: Callable[[], int]) -> int:
     try:
         return run()
     except ConfigError as exc:
-        return _error(command, f"argument {_option(exc.field)}: {exc.reason}")
+        return _error(command, f"argument {_option(exc.field, command)}: {exc.reason}")
     except (DatasetError, FileExistsError, FileNotFoundError, ValueError) as exc:
         return _error(command, str(exc).splitlines()[0])
     except KeyboardInterrupt:
@@ -278,7 +278,11 @@ def _handle(command: str, run: Callable[[], int]) -> int:
         return 130
 
 
-def _option(field: str) -> str:
+def _option(field: str, command: str = "") -> str:
+    """The flag a config field is given by (``online``: ``--set FIELD`` for
+    the fields without one)."""
+    if command == "online" and field in _ONLINE_FIELDS:
+        return _ONLINE_FLAGS.get(field, f"--set {field}")
     return _OPTIONS.get(field, field)
 
 
@@ -371,10 +375,13 @@ _ONLINE_FLAGS = {
 }
 
 
+_ONLINE_FIELDS = frozenset(f.name for f in dataclasses.fields(OnlineConfig))
+
+
 def _online_overrides(pairs: list[str]) -> dict[str, Any]:
     """``online --set KEY=VALUE`` pairs as OnlineConfig fields; a bad pair
     raises :class:`ConfigError` naming ``--set`` and the key."""
-    names = sorted(f.name for f in dataclasses.fields(OnlineConfig))
+    names = sorted(_ONLINE_FIELDS)
     out: dict[str, Any] = {}
     for pair in pairs:
         key, sep, text = pair.partition("=")

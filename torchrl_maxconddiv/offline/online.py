@@ -101,6 +101,10 @@ class OnlineConfig:
     #: DQN's papers) or ``"smooth_l1"`` (TorchRL's ``SACLoss`` default, whose
     #: gradient stops growing at a TD error of 1).
     loss_function: Literal["l2", "smooth_l1"] = "l2"
+    #: SAC's entropy coefficient: ``None`` tunes it toward the target entropy
+    #: ``-dim(action)`` (TorchRL's default, from 1); a number keeps it fixed
+    #: there (the first SAC paper's 0.2 for rewards of scale 1).
+    alpha: float | None = None
     #: Replay buffer capacity.
     buffer_size: int = 1_000_000
     #: DQN: epsilon-greedy from 1 to ``eps_end`` over ``eps_decay_frames``.
@@ -139,6 +143,12 @@ class OnlineConfig:
             raise ConfigError("algo", f"sac here is for boxes: {self.env} is discrete.")
         if self.resolved_algo == "dqn" and not discrete:
             raise ConfigError("algo", f"dqn needs discrete actions: {self.env}.")
+        if self.alpha is not None:
+            if self.resolved_algo != "sac":
+                raise ConfigError(
+                    "alpha", "is SAC's entropy coefficient; dqn has none."
+                )
+            check_positive("alpha", self.alpha)
         check_int("frames", self.frames, 1)
         check_int("init_random_frames", self.init_random_frames, 0)
         check_int("frames_per_batch", self.frames_per_batch, 1)
@@ -204,6 +214,11 @@ def _sac(config: OnlineConfig, env):
         make_qvalue(config, obs_dim, act_dim, norm),
         action_spec=spec,
         loss_function=config.loss_function,
+        **(
+            {}
+            if config.alpha is None
+            else {"fixed_alpha": True, "alpha_init": config.alpha}
+        ),
     )
     loss.make_value_estimator(gamma=config.gamma)
     terms = ("loss_actor", "loss_qvalue", "loss_alpha")
